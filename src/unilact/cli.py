@@ -1,0 +1,126 @@
+"""The `unilact` command: a thin layer over library functions (DESIGN.md §9).
+
+Each sub-command takes `--preset NAME` (a YAML in configs/) and dotted overrides such as
+`collect.action_noise_std=0.1`; flags like `--episodes-per-task` are shorthands for overrides.
+Errors of ours print as one line and exit 2; Ctrl-C exits 130.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+
+from unilact.errors import UnilactError
+
+
+def _add_config_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--preset", default="cpu", help="preset name in configs/ or a YAML path (default: cpu)")
+    p.add_argument("overrides", nargs="*", metavar="KEY=VALUE", help="dotted config overrides, e.g. collect.seed=3")
+
+
+def _load(args, flags: dict[str, object]):
+    from unilact.config import load_config
+
+    extra = [f"{k}={json.dumps(v)}" for k, v in flags.items() if v is not None]
+    return load_config(args.preset, list(args.overrides) + extra)
+
+
+def cmd_collect(args) -> int:
+    from unilact.sim.collect import collect
+
+    cfg = _load(
+        args,
+        {
+            "collect.tasks": args.tasks,
+            "collect.episodes_per_task": args.episodes_per_task,
+            "collect.workers": args.workers,
+            "collect.seed": args.seed,
+            "collect.camera": args.camera,
+            "collect.resolution": args.resolution,
+        },
+    ).collect
+    summary = collect(cfg, args.out, resume=args.resume, progress=not args.quiet)
+    if summary.get("already_complete"):
+        print(f"{args.out}: already complete ({summary['episodes']} episodes); nothing to do")
+        return 0
+    run = summary["this_run"]
+    print(
+        f"{args.out}: {summary['episodes']}/{summary['requested']} episodes, {summary['frames']} frames; "
+        f"{summary['failed_attempts']} failed attempts dropped, {summary['gave_up']} slots given up"
+    )
+    for task, t in summary["per_task"].items():
+        print(
+            f"  {task:26s} {t['episodes']:4d} ep ({t['demo']} demo, {t['video']} video), {t['failed_attempts']} failed attempts"
+        )
+    if run["steps_per_s"]:
+        print(
+            f"  this run: {run['env_steps']} env steps in {run['wall_s']} s = {run['steps_per_s']} steps/s "
+            f"({run['steps_per_s_per_worker']} per worker x {run['workers']}); peak RSS main "
+            f"{run['peak_rss_mb_main']} MB, largest child process {run['peak_rss_mb_largest_child']} MB"
+        )
+    return 0
+
+
+def cmd_validate(args) -> int:
+    from unilact.data.validate import format_summary, validate_dataset
+
+    summary, problems = validate_dataset(args.path)
+    if problems:
+        print(f"{args.path}: {len(problems)} problem(s)")
+        for p in problems:
+            print(f"  - {p}")
+        return 1
+    print(format_summary(summary))
+    if args.contact_sheet:
+        from unilact.data.lerobot import LeRobotDataset
+        from unilact.data.viz import contact_sheet
+
+        print(f"  contact sheet: {contact_sheet(LeRobotDataset(args.path), args.contact_sheet)}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="unilact", description="UniLACT: depth-aware latent actions for VLA policies")
+    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    p = sub.add_parser("collect", help="record scripted-expert Meta-World RGB-D demonstrations (LeRobot v3.0)")
+    p.add_argument("--out", required=True, help="dataset directory to create (or --resume)")
+    p.add_argument("--tasks", help="mt10 or a,b,c (Meta-World v3 task names)")
+    p.add_argument("--episodes-per-task", type=int, help="successful episodes per task")
+    p.add_argument("--workers", type=int, help="parallel collection processes")
+    p.add_argument("--seed", type=int, help="base seed of all layouts")
+    p.add_argument("--camera", help="workspace (ours) or a Meta-World camera name")
+    p.add_argument("--resolution", type=int, help="frame size in pixels (16-1024)")
+    p.add_argument("--resume", action="store_true", help="finish an interrupted collection in --out")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    _add_config_args(p)
+    p.set_defaults(func=cmd_collect)
+
+    p = sub.add_parser("validate", help="check a dataset and print its summary, or every problem found")
+    p.add_argument("path", help="dataset directory")
+    p.add_argument("--contact-sheet", metavar="PNG", help="also render first/middle/last RGB-D frames per task")
+    p.set_defaults(func=cmd_validate)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(
+        level=logging.DEBUG if args.verbose else logging.INFO, format="%(levelname)s %(name)s: %(message)s"
+    )
+    logging.getLogger("OpenGL").setLevel(logging.WARNING)  # PyOpenGL announces a missing optional module
+    try:
+        return args.func(args)
+    except UnilactError as e:
+        print(f"unilact {args.command}: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"unilact {args.command}: interrupted; partial results are kept and resumable", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

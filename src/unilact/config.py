@@ -1,0 +1,254 @@
+"""Typed configs: dataclasses with defaults, YAML presets in `configs/`, dotted overrides.
+
+A preset is a YAML mapping of sections to fields (`collect: {episodes_per_task: 5}`); it may name
+another preset to start from with `extends: NAME`. Overrides are `section.field=value`, the value
+parsed as YAML. Unknown keys and values of the wrong type are a `ConfigError` naming the key, the
+source and, for a misspelling, the nearest valid key.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import os
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from unilact.errors import ConfigError
+
+# The MT10 split used by default (DESIGN.md §4): demos of these tasks feed stage 3; the other
+# tasks appear only as action-free video. drawer-close and window-close are the reverse motions of
+# seen tasks; peg-insert-side needs a grasp like pick-place, so every unseen task has a related seen one.
+DEFAULT_SEEN_TASKS = [
+    "reach-v3",
+    "push-v3",
+    "pick-place-v3",
+    "door-open-v3",
+    "drawer-open-v3",
+    "button-press-topdown-v3",
+    "window-open-v3",
+]
+
+
+@dataclass
+class CollectConfig:
+    """Scripted-expert demonstrations in Meta-World (`unilact collect`).
+
+    What is recorded:
+        tasks: task names, `mt10`, or both (`[mt10, hammer-v3]`).
+        episodes_per_task: successful episodes to keep per task.
+        camera: `workspace` (ours, see docs/camera.md) or a built-in Meta-World camera.
+        resolution: square frame size in pixels, 16-1024.
+        max_steps: step limit of one attempt; an attempt that has not succeeded by then is dropped.
+        post_success_steps: expert steps still recorded after the success flag first rises, so the
+            end state is in the data.
+        action_noise_std: std of Gaussian noise added to the expert's action (then clipped to
+            [-1, 1]); the noisy action is the one executed and recorded.
+        max_attempts: attempts (fresh layouts) per episode slot before giving it up.
+        seed: base seed; every layout seed is derived from (seed, task, slot, attempt).
+    Seen / unseen protocol:
+        seen_tasks: tasks whose episodes may be action-labelled demos; all others are video only.
+        demo_fraction: fraction of a seen task's episodes marked `demo` (the rest are `video`).
+        demo_fraction_by_task: per-task override of demo_fraction (any task, seen or not).
+    Storage:
+        rgb_format: `video` (mp4, H.264 4:4:4) or `image` (PNG embedded in the data parquet).
+        video_crf: H.264 constant rate factor; 0 (default) is lossless in YUV 4:4:4, so frames come
+            back within 2/255 of what was rendered (the RGB<->YUV rounding), at ~5% of raw size.
+        depth_max_m: depth beyond this (the background reads ~80 m) is stored as 0 = invalid.
+        workers: processes that collect in parallel.
+    """
+
+    tasks: list[str] = field(default_factory=lambda: ["mt10"])
+    episodes_per_task: int = 20
+    camera: str = "workspace"
+    resolution: int = 128
+    max_steps: int = 250
+    post_success_steps: int = 5
+    action_noise_std: float = 0.0
+    max_attempts: int = 5
+    seed: int = 0
+    seen_tasks: list[str] = field(default_factory=lambda: list(DEFAULT_SEEN_TASKS))
+    demo_fraction: float = 0.5
+    demo_fraction_by_task: dict[str, float] = field(default_factory=dict)
+    rgb_format: str = "video"
+    video_crf: int = 0
+    depth_max_m: float = 10.0
+    workers: int = 1
+
+    def __post_init__(self):
+        if not 16 <= self.resolution <= 1024:
+            raise ConfigError(f"collect.resolution={self.resolution} is outside 16-1024")
+        if self.episodes_per_task < 1:
+            raise ConfigError(f"collect.episodes_per_task={self.episodes_per_task} must be >= 1")
+        if self.max_steps < 1 or self.max_attempts < 1 or self.workers < 1:
+            raise ConfigError(
+                f"collect.max_steps={self.max_steps}, max_attempts={self.max_attempts} and "
+                f"workers={self.workers} must all be >= 1"
+            )
+        if self.max_steps + self.post_success_steps > 500:  # Meta-World's own episode cap
+            raise ConfigError(
+                f"collect.max_steps + post_success_steps = {self.max_steps + self.post_success_steps} "
+                "exceeds Meta-World's 500-step episode cap"
+            )
+        if self.post_success_steps < 0 or self.action_noise_std < 0:
+            raise ConfigError(
+                f"collect.post_success_steps={self.post_success_steps} and "
+                f"action_noise_std={self.action_noise_std} must be >= 0"
+            )
+        fractions = {"demo_fraction": self.demo_fraction, **self.demo_fraction_by_task}
+        for key, value in fractions.items():
+            if not 0.0 <= value <= 1.0:
+                raise ConfigError(f"collect.{key}={value} must be within [0, 1]")
+        if self.rgb_format not in ("video", "image"):
+            raise ConfigError(f"collect.rgb_format={self.rgb_format!r} must be 'video' or 'image'")
+        if not 0 <= self.video_crf <= 51:
+            raise ConfigError(f"collect.video_crf={self.video_crf} must be within 0-51")
+        if self.depth_max_m <= 0 or self.depth_max_m > 65.535:
+            raise ConfigError(f"collect.depth_max_m={self.depth_max_m} must be within (0, 65.535] (uint16 mm)")
+
+
+@dataclass
+class Config:
+    """Everything one run needs; each section configures one stage."""
+
+    collect: CollectConfig = field(default_factory=CollectConfig)
+
+
+# ---------------------------------------------------------------- loading
+
+
+def config_dir() -> Path:
+    """`$UNILACT_CONFIG_DIR`, else the `configs/` folder of this source checkout."""
+    env = os.environ.get("UNILACT_CONFIG_DIR")
+    return Path(env) if env else Path(__file__).resolve().parents[2] / "configs"
+
+
+def preset_names() -> list[str]:
+    return sorted(p.stem for p in config_dir().glob("*.yaml"))
+
+
+def load_config(preset: str | None = "cpu", overrides: list[str] | None = None) -> Config:
+    """Defaults <- preset YAML (a name in configs/ or a path) <- `section.field=value` overrides."""
+    raw = _read_preset(preset, seen=()) if preset else {}
+    for item in overrides or []:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise ConfigError(f"override {item!r} is not of the form section.field=value")
+        _set_dotted(raw, key.strip(), yaml.safe_load(value), source=f"override {item!r}")
+    return from_dict(Config, raw, source=f"preset {preset!r}" if preset else "defaults")
+
+
+def _read_preset(preset: str, seen: tuple[str, ...]) -> dict:
+    path = Path(preset)
+    if path.suffix not in (".yaml", ".yml"):
+        path = config_dir() / f"{preset}.yaml"
+    if not path.is_file():
+        names = preset_names()
+        raise ConfigError(f"unknown preset {preset!r}{_nearest(preset, names)} (presets: {', '.join(names)})")
+    if str(path) in seen:
+        raise ConfigError(f"{path}: 'extends' makes a cycle: {' -> '.join(seen)}")
+    try:
+        data = yaml.safe_load(path.read_text()) or {}
+    except yaml.YAMLError as e:
+        raise ConfigError(f"{path}: not valid YAML: {e}") from None
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: a preset must be a mapping of sections, got {type(data).__name__}")
+    parent = data.pop("extends", None)
+    base = _read_preset(parent, seen + (str(path),)) if parent else {}
+    return _merge(base, data)
+
+
+def _merge(base: dict, top: dict) -> dict:
+    out = dict(base)
+    for k, v in top.items():
+        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def _set_dotted(raw: dict, key: str, value: Any, source: str) -> None:
+    parts = key.split(".")
+    node = raw
+    for p in parts[:-1]:
+        node = node.setdefault(p, {})
+        if not isinstance(node, dict):
+            raise ConfigError(f"{source}: {p!r} is not a section")
+    node[parts[-1]] = value
+
+
+def _nearest(name: str, choices) -> str:
+    close = difflib.get_close_matches(name, list(choices), n=1, cutoff=0.5)
+    return f" (did you mean {close[0]!r}?)" if close else ""
+
+
+def from_dict(cls: type, data: Any, source: str, prefix: str = ""):
+    """Build dataclass `cls` from a mapping, rejecting unknown keys and ill-typed values."""
+    if not isinstance(data, dict):
+        raise ConfigError(f"{source}: {prefix.rstrip('.') or 'config'} must be a mapping, got {data!r}")
+    hints = typing.get_type_hints(cls)
+    names = [f.name for f in dataclasses.fields(cls)]
+    kwargs = {}
+    for key, value in data.items():
+        if key not in names:
+            full = [prefix + n for n in names]
+            raise ConfigError(f"{source}: unknown key {prefix + key!r}{_nearest(prefix + key, full)}")
+        kwargs[key] = _coerce(hints[key], value, source, prefix + key)
+    try:
+        return cls(**kwargs)
+    except ConfigError as e:
+        raise ConfigError(f"{source}: {e}") from None
+
+
+def _coerce(tp, value, source: str, key: str):
+    origin, args = typing.get_origin(tp), typing.get_args(tp)
+    bad = ConfigError(f"{source}: {key}={value!r} is not a valid {getattr(tp, '__name__', tp)}")
+    if dataclasses.is_dataclass(tp):
+        return from_dict(tp, value, source, key + ".")
+    if origin in (typing.Union, types.UnionType):
+        if value is None and type(None) in args:
+            return None
+        for arg in (a for a in args if a is not type(None)):
+            try:
+                return _coerce(arg, value, source, key)
+            except ConfigError:
+                continue
+        raise bad
+    if origin is list:
+        if isinstance(value, str):  # `a,b,c` on the command line
+            value = [v.strip() for v in value.split(",") if v.strip()]
+        if not isinstance(value, list):
+            raise bad
+        return [_coerce(args[0], v, source, f"{key}[{i}]") for i, v in enumerate(value)]
+    if origin is dict:
+        if not isinstance(value, dict):
+            raise bad
+        return {_coerce(args[0], k, source, key): _coerce(args[1], v, source, f"{key}.{k}") for k, v in value.items()}
+    if tp is bool:
+        if isinstance(value, bool):
+            return value
+        raise bad
+    if tp is int:
+        if isinstance(value, int) and not isinstance(value, bool):
+            return value
+        raise bad
+    if tp is float:
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            return float(value)
+        raise bad
+    if tp is str:
+        if isinstance(value, str):
+            return value
+        raise bad
+    raise ConfigError(f"{source}: {key}: unsupported config type {tp}")
+
+
+def to_dict(cfg) -> dict:
+    return dataclasses.asdict(cfg)
+
+
+def dump_yaml(cfg) -> str:
+    return yaml.safe_dump(to_dict(cfg), sort_keys=False)

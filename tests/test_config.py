@@ -1,0 +1,60 @@
+import pytest
+
+from unilact.config import CollectConfig, Config, load_config
+from unilact.errors import ConfigError
+
+
+def test_defaults_and_preset_extends():
+    cfg = load_config("smoke")
+    assert isinstance(cfg, Config)
+    assert cfg.collect.tasks == ["reach-v3", "drawer-close-v3"]
+    assert cfg.collect.resolution == 64
+    assert cfg.collect.camera == "workspace"  # inherited from cpu via `extends`
+
+
+def test_overrides_are_typed():
+    cfg = load_config(
+        "cpu", ["collect.episodes_per_task=7", "collect.action_noise_std=0.1", "collect.tasks=reach,push"]
+    )
+    assert cfg.collect.episodes_per_task == 7
+    assert cfg.collect.action_noise_std == pytest.approx(0.1)
+    assert cfg.collect.tasks == ["reach", "push"]
+    assert isinstance(load_config("cpu", ["collect.action_noise_std=1"]).collect.action_noise_std, float)
+
+
+def test_misspelt_key_names_nearest():
+    with pytest.raises(
+        ConfigError, match=r"unknown key 'collect.episode_per_task'.*did you mean 'collect.episodes_per_task'"
+    ):
+        load_config("cpu", ["collect.episode_per_task=3"])
+    with pytest.raises(ConfigError, match=r"unknown key 'colect'.*did you mean 'collect'"):
+        load_config("cpu", ["colect.seed=3"])
+
+
+def test_misspelt_key_in_preset_file(tmp_path):
+    p = tmp_path / "mine.yaml"
+    p.write_text("collect:\n  resolutoin: 64\n")
+    with pytest.raises(ConfigError, match=r"resolutoin.*did you mean 'collect.resolution'"):
+        load_config(str(p))
+
+
+def test_wrong_types_and_ranges():
+    with pytest.raises(ConfigError, match="episodes_per_task='many'"):
+        load_config("cpu", ["collect.episodes_per_task=many"])
+    with pytest.raises(ConfigError, match="episodes_per_task=2.5"):
+        load_config("cpu", ["collect.episodes_per_task=2.5"])
+    with pytest.raises(ConfigError, match="resolution=8 is outside 16-1024"):
+        load_config("cpu", ["collect.resolution=8"])
+    with pytest.raises(ConfigError, match="resolution=2048"):
+        CollectConfig(resolution=2048)
+    with pytest.raises(ConfigError, match="demo_fraction=1.5"):
+        load_config("cpu", ["collect.demo_fraction=1.5"])
+    with pytest.raises(ConfigError, match="500-step"):
+        load_config("cpu", ["collect.max_steps=499"])
+
+
+def test_bad_override_syntax_and_unknown_preset():
+    with pytest.raises(ConfigError, match="section.field=value"):
+        load_config("cpu", ["collect.seed"])
+    with pytest.raises(ConfigError, match=r"unknown preset 'cpuu'.*did you mean 'cpu'"):
+        load_config("cpuu")

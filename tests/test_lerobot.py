@@ -1,0 +1,119 @@
+"""Write -> read round trips of the LeRobot v3.0 writer, on synthetic episodes."""
+
+import json
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+
+from unilact.data.episode import Episode
+from unilact.data.lerobot import PARTIAL_MARKER, Features, LeRobotDataset, LeRobotWriter
+from unilact.errors import DatasetError
+
+
+def make_episode(rng, t=30, size=32, index=0, role="demo"):
+    # Smooth images (a moving gradient + a small coloured square), like rendered frames.
+    yy, xx = np.mgrid[0:size, 0:size]
+    rgb = np.zeros((t, size, size, 3), np.uint8)
+    for k in range(t):
+        rgb[k, ..., 0] = (xx * 4 + k * 3) % 256
+        rgb[k, ..., 1] = (yy * 4) % 256
+        rgb[k, ..., 2] = 90
+        rgb[k, 5 + k % 10 : 8 + k % 10, 10:13] = (0, 255, 0)
+    depth = rng.uniform(0.5, 3.0, (t, size, size)).astype(np.float32)
+    depth[:, 0, 0] = 80.0  # background beyond the working range
+    depth[:, 0, 1] = np.nan
+    return Episode(
+        rgb=rgb,
+        depth=depth,
+        actions=rng.uniform(-1, 1, (t, 4)).astype(np.float32),
+        states=rng.normal(size=(t, 39)).astype(np.float32),
+        success=np.arange(t) >= t - 3,
+        instruction=f"do thing {index % 2}",
+        task=f"task-{index % 2}",
+        fps=80,
+        role=role,
+        index=index,
+    )
+
+
+def write_dataset(root, episodes, rgb_format="video", slots=None):
+    features = Features("cam", 32, 32, 39, 4, 80, rgb_format)
+    writer = LeRobotWriter(root, features, crf=0, depth_max_m=10.0)
+    root.mkdir(parents=True, exist_ok=True)
+    (root / PARTIAL_MARKER).write_text("{}")
+    for slot, ep in zip(slots or range(len(episodes)), episodes, strict=True):
+        writer.write_episode(slot, ep, {"layout_seed": 100 + slot})
+    writer.finalize("test", {"note": "synthetic"})
+    return root
+
+
+@pytest.mark.parametrize("rgb_format", ["video", "image"])
+def test_round_trip(tmp_path, rgb_format):
+    rng = np.random.default_rng(0)
+    eps = [make_episode(rng, t=20 + 5 * i, index=i, role=("demo", "video")[i % 2]) for i in range(3)]
+    ds = LeRobotDataset(write_dataset(tmp_path / "ds", eps, rgb_format))
+    assert len(ds) == 3 and ds.num_frames == 20 + 25 + 30
+    for src, got in zip(eps, ds, strict=True):
+        np.testing.assert_array_equal(got.actions, src.actions)
+        np.testing.assert_array_equal(got.states, src.states)
+        np.testing.assert_array_equal(got.success, src.success)
+        assert got.instruction == src.instruction and got.task == src.task and got.role == src.role
+        assert got.meta["layout_seed"] == 100 + src.index
+        # depth: millimetre PNG, so within 0.5 mm; out-of-range and NaN come back as 0 = invalid
+        valid = np.isfinite(src.depth) & (src.depth <= 10)
+        assert np.abs(got.depth[valid] - src.depth[valid]).max() <= 0.0005 + 1e-6
+        assert (got.depth[~valid] == 0).all()
+        err = np.abs(got.rgb.astype(int) - src.rgb.astype(int))
+        if rgb_format == "image":
+            assert err.max() == 0
+        else:  # H.264 4:4:4 at CRF 0: only RGB<->YUV rounding (docs/dataset-format.md)
+            assert err.mean() < 0.6 and err.max() <= 2
+
+
+def test_v3_layout_and_metadata(tmp_path):
+    rng = np.random.default_rng(1)
+    root = write_dataset(tmp_path / "ds", [make_episode(rng, index=i) for i in range(2)], slots=[3, 7])
+    info = json.loads((root / "meta/info.json").read_text())
+    assert info["codebase_version"] == "v3.0" and info["fps"] == 80
+    assert info["total_episodes"] == 2 and info["total_frames"] == 60 and info["total_tasks"] == 2
+    depth = info["features"]["observation.images.cam_depth"]
+    assert depth["info"]["is_depth_map"] is True and depth["info"]["depth_unit"] == "mm"
+    assert info["features"]["observation.images.cam"]["dtype"] == "video"
+    assert (root / "videos/observation.images.cam/chunk-000/file-003.mp4").is_file()
+    assert (root / "videos/observation.images.cam/chunk-000/file-007.mp4").is_file()
+    data = pq.read_table(root / "data/chunk-000/file-000.parquet")
+    assert data.column("index").to_pylist() == list(range(60))
+    assert data.column("episode_index").to_pylist() == [0] * 30 + [1] * 30
+    eps = pq.read_table(root / "meta/episodes/chunk-000/file-000.parquet").to_pylist()
+    assert [e["videos/observation.images.cam/file_index"] for e in eps] == [3, 7]
+    assert eps[1]["dataset_from_index"] == 30 and eps[1]["dataset_to_index"] == 60
+    stats = json.loads((root / "meta/stats.json").read_text())
+    for key in ("min", "max", "mean", "std", "count", "q01", "q50", "q99"):
+        assert key in stats["action"]
+    all_actions = np.array(data.column("action").to_pylist())
+    np.testing.assert_allclose(stats["action"]["mean"], all_actions.mean(0), atol=1e-6)
+    np.testing.assert_allclose(stats["action"]["std"], all_actions.std(0), atol=1e-6)
+    assert not (root / ".staging").exists() and not (root / PARTIAL_MARKER).exists()
+
+
+def test_partial_dataset_never_reads_as_complete(tmp_path):
+    rng = np.random.default_rng(2)
+    root = tmp_path / "ds"
+    writer = LeRobotWriter(root, Features("cam", 32, 32, 39, 4, 80), crf=0)
+    root.mkdir()
+    (root / PARTIAL_MARKER).write_text(json.dumps({"total_slots": 2}))
+    writer.write_episode(0, make_episode(rng), {})
+    with pytest.raises(DatasetError, match=r"incomplete collection \(1/2 episodes staged\).*--resume"):
+        LeRobotDataset(root)
+
+
+def test_episode_type_rejects_bad_arrays():
+    rng = np.random.default_rng(3)
+    ep = make_episode(rng)
+    with pytest.raises(DatasetError, match="actions must be"):
+        Episode(rgb=ep.rgb, actions=ep.actions[:-1], instruction="x", task="t", fps=10)
+    with pytest.raises(DatasetError, match="empty episode"):
+        Episode(rgb=ep.rgb[:0], actions=None, instruction="x", task="t", fps=10)
+    with pytest.raises(DatasetError, match="rgb must be"):
+        Episode(rgb=ep.rgb.astype(np.float32), actions=None, instruction="x", task="t", fps=10)
