@@ -40,9 +40,7 @@ class Episode:
         if t == 0:
             raise DatasetError(f"{where}: empty episode (0 frames)")
         if self.depth is not None and (self.depth.shape != (t, h, w) or self.depth.dtype != np.float32):
-            raise DatasetError(
-                f"{where}: depth must be {(t, h, w)} float32, got {self.depth.shape} {self.depth.dtype}"
-            )
+            raise DatasetError(f"{where}: depth must be {(t, h, w)} float32, got {self.depth.shape} {self.depth.dtype}")
         for name in ("actions", "states"):
             arr = getattr(self, name)
             if arr is not None and (arr.ndim != 2 or len(arr) != t or arr.dtype != np.float32):

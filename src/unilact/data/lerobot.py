@@ -91,7 +91,7 @@ def array_stats(x: np.ndarray) -> dict:
         "std": x.std(axis=0),
         "count": np.array([x.shape[0]]),
     }
-    for level, v in zip(STAT_QUANTILES, q):
+    for level, v in zip(STAT_QUANTILES, q, strict=True):
         out[f"q{round(level * 100):02d}"] = v
     return {k: np.asarray(v).tolist() for k, v in out.items()}
 
@@ -379,7 +379,9 @@ class LeRobotDataset:
         self.info = _read_json(self.root / "meta/info.json")
         version = self.info.get("codebase_version")
         if version != CODEBASE_VERSION:
-            raise DatasetError(f"{self.root / 'meta/info.json'}: codebase_version {version!r} is not supported (want {CODEBASE_VERSION!r})")
+            raise DatasetError(
+                f"{self.root / 'meta/info.json'}: codebase_version {version!r} is not supported (want {CODEBASE_VERSION!r})"
+            )
         for key in ("fps", "features", "total_episodes", "total_frames", "data_path"):
             if key not in self.info:
                 raise DatasetError(f"{self.root / 'meta/info.json'}: field {key!r} missing")

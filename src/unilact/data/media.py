@@ -52,7 +52,9 @@ def decode_video(path: Path, start_s: float = 0.0, num_frames: int | None = None
                 break
         reader.close()
     except (RuntimeError, OSError, StopIteration, KeyError) as e:
-        raise DatasetError(f"{path}: cannot decode video: {str(e).splitlines()[0] if str(e) else type(e).__name__}") from None
+        raise DatasetError(
+            f"{path}: cannot decode video: {str(e).splitlines()[0] if str(e) else type(e).__name__}"
+        ) from None
     if not frames:
         raise DatasetError(f"{path}: video has no frames after {start_s:.3f} s")
     return np.stack(frames)

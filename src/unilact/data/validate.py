@@ -10,7 +10,14 @@ import numpy as np
 from unilact.data.lerobot import LeRobotDataset
 from unilact.errors import DatasetError
 
-_EPISODE_COLUMNS = ("episode_index", "length", "data/chunk_index", "data/file_index", "dataset_from_index", "dataset_to_index")
+_EPISODE_COLUMNS = (
+    "episode_index",
+    "length",
+    "data/chunk_index",
+    "data/file_index",
+    "dataset_from_index",
+    "dataset_to_index",
+)
 
 
 def validate_dataset(path: str | Path) -> tuple[dict | None, list[str]]:
@@ -29,7 +36,9 @@ def validate_dataset(path: str | Path) -> tuple[dict | None, list[str]]:
             problems.append(str(e))
             continue
         except (KeyError, IndexError, ValueError) as e:
-            problems.append(f"{ds.root}: episode {meta.get('episode_index', i)}: malformed metadata ({type(e).__name__}: {e})")
+            problems.append(
+                f"{ds.root}: episode {meta.get('episode_index', i)}: malformed metadata ({type(e).__name__}: {e})"
+            )
             continue
         problems += _check_episode(ds, ep, meta)
         roles[ep.role] += 1
@@ -49,7 +58,9 @@ def validate_dataset(path: str | Path) -> tuple[dict | None, list[str]]:
         "roles": dict(roles),
         "modalities": {
             "rgb": f"{ds.rgb_key} ({ds.features[ds.rgb_key]['dtype']}, {h}x{w})",
-            "depth": f"{ds.depth_key} ({ds.features[ds.depth_key]['info'].get('depth_unit')})" if ds.depth_key else None,
+            "depth": f"{ds.depth_key} ({ds.features[ds.depth_key]['info'].get('depth_unit')})"
+            if ds.depth_key
+            else None,
             "state": ds.features.get("observation.state", {}).get("shape"),
             "action": ds.features.get("action", {}).get("shape"),
         },
@@ -61,7 +72,9 @@ def _check_metadata(ds: LeRobotDataset) -> list[str]:
     info, where = ds.info, ds.root / "meta/info.json"
     problems = []
     if info["total_episodes"] != len(ds.episodes):
-        problems.append(f"{where}: total_episodes={info['total_episodes']} but meta/episodes has {len(ds.episodes)} rows")
+        problems.append(
+            f"{where}: total_episodes={info['total_episodes']} but meta/episodes has {len(ds.episodes)} rows"
+        )
     missing = [c for c in _EPISODE_COLUMNS if ds.episodes and c not in ds.episodes[0]]
     if missing:
         problems.append(f"{ds.root / 'meta/episodes'}: columns missing: {', '.join(missing)}")

@@ -40,7 +40,11 @@ def contact_sheet(ds: LeRobotDataset, out: str | Path, max_tasks: int = 20) -> P
                 axes[r, 3 + c].set_title(f"depth t={'first middle last'.split()[c]}", fontsize=9)
         axes[r, 0].set_ylabel(f"{task}\nep {ep.index}, {len(ep)} fr\n{lo:.2f}-{hi:.2f} m", fontsize=8)
         axes[r, 3].set_xlabel(f'"{ep.instruction}"', fontsize=7)
-    fig.suptitle(f"{ds.root.name}: {len(ds)} episodes, {ds.num_frames} frames (read back from the saved dataset)", fontsize=10, y=0.998)
+    fig.suptitle(
+        f"{ds.root.name}: {len(ds)} episodes, {ds.num_frames} frames (read back from the saved dataset)",
+        fontsize=10,
+        y=0.998,
+    )
     fig.tight_layout(rect=(0, 0, 1, 0.985))
     out = Path(out)
     with atomic_path(out) as tmp:
