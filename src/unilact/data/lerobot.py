@@ -35,6 +35,7 @@ from unilact.data.media import (
     encode_video,
     mm_to_depth,
 )
+from unilact.data.sources import EpisodeSource
 from unilact.errors import DatasetError
 
 CODEBASE_VERSION = "v3.0"
@@ -47,6 +48,14 @@ EPISODES_PATH = "meta/episodes/chunk-000/file-000.parquet"
 PARTIAL_MARKER = ".unilact-partial.json"
 STAGING = ".staging"
 STAT_QUANTILES = (0.01, 0.10, 0.50, 0.90, 0.99)
+_EPISODE_COLUMNS = (
+    "episode_index",
+    "length",
+    "data/chunk_index",
+    "data/file_index",
+    "dataset_from_index",
+    "dataset_to_index",
+)
 
 
 # ---------------------------------------------------------------- atomic files
@@ -139,15 +148,18 @@ def aggregate_stats(per_episode: list[dict]) -> dict:
 
 @dataclass
 class Features:
-    """The camera and vector features of a dataset we write."""
+    """The camera and vector features of a dataset we write; 0 / False leaves a feature out."""
 
     camera: str
     height: int
     width: int
-    state_dim: int
-    action_dim: int
-    fps: int
+    state_dim: int  # 0: no observation.state
+    action_dim: int  # 0: no action
+    fps: float
     rgb_format: str = "video"  # "video" | "image"
+    depth: bool = True
+    success: bool = True
+    depth_info: dict | None = None  # extra `info` of the depth feature (e.g. a non-metric source)
 
     @property
     def rgb_key(self) -> str:
@@ -173,23 +185,20 @@ class Features:
                 "has_audio": False,
             }
         scalar = {"shape": [1], "names": None}
-        return {
-            self.rgb_key: rgb,
-            self.depth_key: {
-                "dtype": "image",
-                "shape": [self.height, self.width, 1],
-                **hw,
-                "info": {"is_depth_map": True, "depth_unit": "mm", "invalid_value": 0},
-            },
-            "observation.state": {"dtype": "float32", "shape": [self.state_dim], "names": None},
-            "action": {"dtype": "float32", "shape": [self.action_dim], "names": None},
-            "next.success": {"dtype": "bool", **scalar},
-            "timestamp": {"dtype": "float32", **scalar},
-            "frame_index": {"dtype": "int64", **scalar},
-            "episode_index": {"dtype": "int64", **scalar},
-            "index": {"dtype": "int64", **scalar},
-            "task_index": {"dtype": "int64", **scalar},
-        }
+        out = {self.rgb_key: rgb}
+        if self.depth:
+            depth_info = {"is_depth_map": True, "depth_unit": "mm", "invalid_value": 0, **(self.depth_info or {})}
+            out[self.depth_key] = {"dtype": "image", "shape": [self.height, self.width, 1], **hw, "info": depth_info}
+        if self.state_dim:
+            out["observation.state"] = {"dtype": "float32", "shape": [self.state_dim], "names": None}
+        if self.action_dim:
+            out["action"] = {"dtype": "float32", "shape": [self.action_dim], "names": None}
+        if self.success:
+            out["next.success"] = {"dtype": "bool", **scalar}
+        for name, dtype in (("timestamp", "float32"), ("frame_index", "int64"), ("episode_index", "int64"),
+                            ("index", "int64"), ("task_index", "int64")):  # fmt: skip
+            out[name] = {"dtype": dtype, **scalar}
+        return out
 
 
 _IMAGE_STRUCT = pa.struct([("bytes", pa.binary()), ("path", pa.string())])
@@ -227,14 +236,27 @@ class LeRobotWriter:
             raise DatasetError(f"episode slot {slot}: rgb {ep.rgb.shape[1:]} != {(f.height, f.width, 3)}")
         t = len(ep)
         columns = {
-            "observation.state": pa.array(list(ep.states), type=pa.list_(pa.float32())),
-            "action": pa.array(list(ep.actions), type=pa.list_(pa.float32())),
-            "next.success": pa.array(ep.success, type=pa.bool_()),
             "frame_index": pa.array(np.arange(t), type=pa.int64()),
             "timestamp": pa.array(np.arange(t, dtype=np.float32) / np.float32(f.fps), type=pa.float32()),
         }
-        depth_mm = depth_to_mm(ep.depth, self.depth_max_m)
-        columns[f.depth_key] = _image_column([encode_png(d) for d in depth_mm])
+        stats = {f.rgb_key: image_stats(ep.rgb.astype(np.float32) / 255.0)}
+        for key, arr, dim in (("observation.state", ep.states, f.state_dim), ("action", ep.actions, f.action_dim)):
+            if not dim:
+                continue
+            if arr is None or arr.shape[1] != dim:
+                got = None if arr is None else arr.shape[1]
+                raise DatasetError(f"episode slot {slot}: {key} has {got} values per frame, dataset expects {dim}")
+            columns[key] = pa.array(list(arr), type=pa.list_(pa.float32()))
+            stats[key] = array_stats(arr)
+        if f.success:
+            success = ep.success if ep.success is not None else np.zeros(t, bool)
+            columns["next.success"] = pa.array(success, type=pa.bool_())
+        if f.depth:
+            if ep.depth is None:
+                raise DatasetError(f"episode slot {slot}: no depth, but the dataset has {f.depth_key}")
+            depth_mm = depth_to_mm(ep.depth, self.depth_max_m)
+            columns[f.depth_key] = _image_column([encode_png(d) for d in depth_mm])
+            stats[f.depth_key] = depth_stats(depth_mm)
         if f.rgb_format == "image":
             columns[f.rgb_key] = _image_column([encode_png(im) for im in ep.rgb])
         else:
@@ -243,12 +265,6 @@ class LeRobotWriter:
                 encode_video(ep.rgb, tmp, f.fps, self.crf)
         with atomic_path(self.staging / f"episode_{slot:06d}.parquet") as tmp:
             pq.write_table(pa.table(columns), tmp)
-        stats = {
-            "observation.state": array_stats(ep.states),
-            "action": array_stats(ep.actions),
-            f.rgb_key: image_stats(ep.rgb.astype(np.float32) / 255.0),
-            f.depth_key: depth_stats(depth_mm),
-        }
         record = {"slot": slot, "length": t, "instruction": ep.instruction, "task_name": ep.task, "role": ep.role}
         write_json_atomic(self.staging / f"episode_{slot:06d}.json", {**record, **meta, "stats": stats})
 
@@ -368,10 +384,14 @@ def check_not_partial(root: Path) -> None:
         )
 
 
-class LeRobotDataset:
-    """Read access to a complete LeRobot v3.0 dataset: metadata eagerly, frames per episode."""
+class LeRobotDataset(EpisodeSource):
+    """Read access to a complete LeRobot v3.0 dataset: metadata eagerly, frames per episode.
 
-    def __init__(self, root: str | Path):
+    `rgb_key` / `depth_key` choose the camera features (default: the first non-depth camera and
+    the first feature flagged `is_depth_map`).
+    """
+
+    def __init__(self, root: str | Path, rgb_key: str | None = None, depth_key: str | None = None):
         self.root = Path(root)
         if not self.root.is_dir():
             raise DatasetError(f"{self.root}: no such dataset directory")
@@ -385,9 +405,10 @@ class LeRobotDataset:
         for key in ("fps", "features", "total_episodes", "total_frames", "data_path"):
             if key not in self.info:
                 raise DatasetError(f"{self.root / 'meta/info.json'}: field {key!r} missing")
+        self.format = f"LeRobot {version}"
         self.fps = float(self.info["fps"])
         self.features = self.info["features"]
-        self.rgb_key, self.depth_key = self._camera_keys()
+        self.rgb_key, self.depth_key = self._camera_keys(rgb_key, depth_key)
         files = sorted((self.root / "meta/episodes").glob("chunk-*/file-*.parquet"))
         if not files:
             raise DatasetError(f"{self.root / 'meta/episodes'}: no episode metadata files")
@@ -395,24 +416,65 @@ class LeRobotDataset:
         self.episodes.sort(key=lambda e: e["episode_index"])
         tasks = _read_parquet(self.root / "meta/tasks.parquet").to_pylist()
         self.tasks = {t["task_index"]: t["task"] for t in tasks}
+        for e in self.episodes:
+            e.setdefault("role", "demo")
+            e.setdefault("instruction", (e.get("tasks") or [""])[0])
+            e.setdefault("task_name", e["instruction"])
         extra = self.root / "meta/unilact.json"
         self.extra = _read_json(extra) if extra.exists() else {}
         self._data_cache: tuple[Path, pa.Table] | None = None
 
-    def _camera_keys(self) -> tuple[str, str | None]:
+    def _camera_keys(self, rgb_key: str | None, depth_key: str | None) -> tuple[str, str | None]:
+        where = self.root / "meta/info.json"
         cams = {k: v for k, v in self.features.items() if v.get("dtype") in ("video", "image")}
         depth = [k for k, v in cams.items() if (v.get("info") or {}).get("is_depth_map")]
         rgb = [k for k in cams if k not in depth]
-        if not rgb:
-            raise DatasetError(f"{self.root / 'meta/info.json'}: no RGB camera feature")
-        return rgb[0], (depth[0] if depth else None)
+        for key, name in ((rgb_key, "rgb_key"), (depth_key, "depth_key")):
+            if key is not None and key not in cams:
+                raise DatasetError(f"{where}: {name}={key!r} is not a camera feature (cameras: {', '.join(cams)})")
+        if rgb_key is None and not rgb:
+            raise DatasetError(f"{where}: no RGB camera feature")
+        return rgb_key or rgb[0], depth_key or (depth[0] if depth else None)
 
-    def __len__(self) -> int:
-        return len(self.episodes)
+    def modalities(self) -> dict[str, str | None]:
+        rgb = self.features[self.rgb_key]
+        h, w = rgb["shape"][:2]
+        depth = self.features[self.depth_key]["info"].get("depth_unit") if self.depth_key else None
+        return {
+            "rgb": f"{self.rgb_key} ({rgb['dtype']}, {h}x{w})",
+            "depth": f"{self.depth_key} ({depth})" if self.depth_key else None,
+            "state": str(self.features["observation.state"]["shape"]) if "observation.state" in self.features else None,
+            "action": str(self.features["action"]["shape"]) if "action" in self.features else None,
+        }
 
-    @property
-    def num_frames(self) -> int:
-        return int(sum(e["length"] for e in self.episodes))
+    def check(self) -> list[str]:
+        info, where = self.info, self.root / "meta/info.json"
+        problems = []
+        if info["total_episodes"] != len(self.episodes):
+            problems.append(
+                f"{where}: total_episodes={info['total_episodes']} but meta/episodes has {len(self.episodes)} rows"
+            )
+        missing = [c for c in _EPISODE_COLUMNS if self.episodes and c not in self.episodes[0]]
+        if missing:
+            problems.append(f"{self.root / 'meta/episodes'}: columns missing: {', '.join(missing)}")
+            return problems
+        if self.num_frames != info["total_frames"]:
+            problems.append(
+                f"{where}: total_frames={info['total_frames']} but episode lengths sum to {self.num_frames}"
+            )
+        if info.get("total_tasks") is not None and info["total_tasks"] != len(self.tasks):
+            problems.append(f"{where}: total_tasks={info['total_tasks']} but meta/tasks.parquet has {len(self.tasks)}")
+        indices = [e["episode_index"] for e in self.episodes]
+        if indices != list(range(len(indices))):
+            problems.append(f"{self.root / 'meta/episodes'}: episode_index is not 0..{len(indices) - 1}")
+        for e in self.episodes:
+            if e["dataset_to_index"] - e["dataset_from_index"] != e["length"]:
+                problems.append(
+                    f"{self.root}: episode {e['episode_index']}: dataset_from/to_index do not span length {e['length']}"
+                )
+        if not (self.root / "meta/stats.json").is_file():
+            problems.append(f"{self.root / 'meta/stats.json'}: missing")
+        return problems
 
     def _data_table(self, meta: dict) -> pa.Table:
         rel = self.info["data_path"].format(chunk_index=meta["data/chunk_index"], file_index=meta["data/file_index"])
@@ -450,9 +512,9 @@ class LeRobotDataset:
             states=_vector(part, "observation.state", where) if "observation.state" in cols else None,
             success=part.column("next.success").to_numpy(zero_copy_only=False) if "next.success" in cols else None,
             instruction=self.tasks.get(task_idx, (meta.get("tasks") or [""])[0]),
-            task=meta.get("task_name") or self.tasks.get(task_idx, ""),
+            task=meta["task_name"],
             fps=self.fps,
-            role=meta.get("role") or "demo",
+            role=meta["role"],
             index=int(meta["episode_index"]),
             meta={k: v for k, v in meta.items() if not k.startswith(("stats/", "videos/", "data/"))},
         )
@@ -470,10 +532,6 @@ class LeRobotDataset:
         if len(frames) != meta["length"]:
             raise DatasetError(f"{self.root / rel}: {len(frames)} frames decoded, episode has {meta['length']}")
         return frames
-
-    def __iter__(self):
-        for i in range(len(self)):
-            yield self.episode(i)
 
 
 def _vector(table: pa.Table, name: str, where: str) -> np.ndarray:

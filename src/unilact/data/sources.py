@@ -1,0 +1,80 @@
+"""Every dataset reader returns `Episode`s through one small interface; `open_dataset` picks the
+reader from the folder layout (LeRobot v3.0 / v2.1, CALVIN split folder, RLDS / OXE TFRecords)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from unilact.data.episode import Episode
+from unilact.errors import DatasetError
+
+
+class EpisodeSource:
+    """Base class of readers. Subclasses set `root`, `fps`, `format` and `episodes` in __init__.
+
+    `episodes[i]` is a metadata dict with at least `length`, `role` ("demo" | "video"),
+    `task_name` and `instruction`; `episode(i)` decodes frames. Readers may be opened cheaply:
+    only `episode(i)` touches frame data.
+    """
+
+    root: Path
+    fps: float
+    format: str
+    episodes: list[dict]
+
+    def __len__(self) -> int:
+        return len(self.episodes)
+
+    def __iter__(self):
+        for i in range(len(self)):
+            yield self.episode(i)
+
+    @property
+    def num_frames(self) -> int:
+        return int(sum(e["length"] for e in self.episodes))
+
+    def episode(self, i: int, load_rgb: bool = True) -> Episode:
+        raise NotImplementedError
+
+    def modalities(self) -> dict[str, str | None]:
+        """Human-readable description of rgb / depth / state / action (None where absent)."""
+        raise NotImplementedError
+
+    def check(self) -> list[str]:
+        """Problems visible from the metadata alone (no frame decoding); [] when consistent."""
+        return []
+
+
+def detect_format(path: str | Path) -> str:
+    """-> 'lerobot' | 'calvin' | 'rlds', from files present; DatasetError if none fits."""
+    root = Path(path)
+    if not root.is_dir():
+        raise DatasetError(f"{root}: no such dataset directory")
+    if (root / "meta").is_dir() or (root / ".unilact-partial.json").is_file():
+        return "lerobot"
+    if (root / "ep_start_end_ids.npy").is_file() or any(root.glob("episode_*.npz")):
+        return "calvin"
+    if any(root.glob("*.tfrecord*")):
+        return "rlds"
+    if (root / "training").is_dir() and ((root / "training/ep_start_end_ids.npy").is_file()):
+        raise DatasetError(f"{root}: a CALVIN task folder; give one split, e.g. {root / 'training'}")
+    raise DatasetError(
+        f"{root}: not a dataset layout we read (LeRobot meta/info.json, CALVIN ep_start_end_ids.npy + "
+        "episode_*.npz, or RLDS *.tfrecord files)"
+    )
+
+
+def open_dataset(path: str | Path, **options) -> EpisodeSource:
+    """Open any supported dataset; `options` go to the reader (e.g. rgb_key=..., depth_key=...)."""
+    kind = detect_format(path)
+    if kind == "lerobot":
+        from unilact.data.lerobot import LeRobotDataset
+
+        return LeRobotDataset(path, **options)
+    if kind == "calvin":
+        from unilact.data.calvin import CalvinDataset
+
+        return CalvinDataset(path, **options)
+    from unilact.data.rlds import RLDSDataset
+
+    return RLDSDataset(path, **options)
