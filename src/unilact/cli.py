@@ -81,6 +81,15 @@ def cmd_validate(args) -> int:
     return 0
 
 
+def cmd_cache(args) -> int:
+    from unilact.data.cache import build_cache
+
+    cfg = _load(args, {"data.resolution": args.resolution}).data
+    cache = build_cache(args.dataset, args.out, cfg, progress=not args.quiet)
+    print(cache.describe())
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="unilact", description="UniLACT: depth-aware latent actions for VLA policies")
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
@@ -103,6 +112,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("path", help="dataset directory")
     p.add_argument("--contact-sheet", metavar="PNG", help="also render first/middle/last RGB-D frames per task")
     p.set_defaults(func=cmd_validate)
+
+    p = sub.add_parser("cache", help="decode a dataset once into memory-mapped arrays at the training resolution")
+    p.add_argument("--dataset", required=True, help="any supported dataset (LeRobot, CALVIN split, RLDS)")
+    p.add_argument("--out", help="cache directory (default: DATASET.cache beside the dataset)")
+    p.add_argument("--resolution", type=int, help="training resolution in pixels")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    _add_config_args(p)
+    p.set_defaults(func=cmd_cache)
     return parser
 
 

@@ -113,10 +113,70 @@ class CollectConfig:
 
 
 @dataclass
+class DataConfig:
+    """How a dataset is read, cached and cut into training windows (`unilact cache`, all stages).
+
+    Reading:
+        rgb_key / depth_key: camera features to use (None: the dataset's first RGB / depth camera).
+    Cache (decoded once, memory-mapped):
+        resolution: square training resolution; frames are resized to it (RGB antialiased,
+            depth nearest-neighbour so no depth is invented at object edges).
+        depth_norm: `clip` (metric clip to [depth_near, depth_far] -> [0, 1]), `minmax` (per frame,
+            the official code's choice) or `auto`: clip for metric depth, minmax for depth a model
+            predicted up to scale (datasets flagged `is_metric: false`).
+        depth_near / depth_far: the clip range in metres.
+        depth_invalid_fill: value given to invalid depth (0 / NaN) after normalisation; 1 = far.
+    Windows:
+        frame_offset: H, frames between o_t and o_{t+H} (stage 1 pairs, latent labels).
+        frame_offset_s: H in seconds instead (converted with the dataset's fps); overrides frame_offset.
+        action_chunk: actions per policy sample (stage 3), padded with a mask at episode ends.
+        augment_shift: random-shift augmentation in pixels (0 = off), the same for RGB and depth
+            and for both frames of a pair.
+    """
+
+    rgb_key: str | None = None
+    depth_key: str | None = None
+    resolution: int = 128
+    depth_norm: str = "auto"
+    depth_near: float = 0.2
+    depth_far: float = 3.0
+    depth_invalid_fill: float = 1.0
+    frame_offset: int = 5
+    frame_offset_s: float | None = None
+    action_chunk: int = 5
+    augment_shift: int = 4
+
+    def __post_init__(self):
+        if not 16 <= self.resolution <= 1024:
+            raise ConfigError(f"data.resolution={self.resolution} is outside 16-1024")
+        if self.depth_norm not in ("auto", "clip", "minmax"):
+            raise ConfigError(f"data.depth_norm={self.depth_norm!r} must be 'auto', 'clip' or 'minmax'")
+        if not 0 <= self.depth_near < self.depth_far:
+            raise ConfigError(f"data.depth_near={self.depth_near} must be >= 0 and < depth_far={self.depth_far}")
+        if not 0.0 <= self.depth_invalid_fill <= 1.0:
+            raise ConfigError(f"data.depth_invalid_fill={self.depth_invalid_fill} must be within [0, 1]")
+        if self.frame_offset < 1 or (self.frame_offset_s is not None and self.frame_offset_s <= 0):
+            raise ConfigError(
+                f"data.frame_offset={self.frame_offset} must be >= 1 and frame_offset_s={self.frame_offset_s} > 0"
+            )
+        if self.action_chunk < 1 or self.augment_shift < 0:
+            raise ConfigError(
+                f"data.action_chunk={self.action_chunk} must be >= 1 and augment_shift={self.augment_shift} >= 0"
+            )
+
+    def offset_frames(self, fps: float) -> int:
+        """H in frames for a dataset recorded at `fps`."""
+        if self.frame_offset_s is None:
+            return self.frame_offset
+        return max(1, round(self.frame_offset_s * fps))
+
+
+@dataclass
 class Config:
     """Everything one run needs; each section configures one stage."""
 
     collect: CollectConfig = field(default_factory=CollectConfig)
+    data: DataConfig = field(default_factory=DataConfig)
 
 
 # ---------------------------------------------------------------- loading

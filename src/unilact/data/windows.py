@@ -1,0 +1,185 @@
+"""Training windows over a `FrameCache` (torch Datasets); none crosses an episode boundary.
+
+- `PairWindows` (stage 1): (o_t, o_{t+H}) RGB and depth, with the actions in between for probes.
+- `PolicyWindows` (stages 2-3): o_t RGB, instruction, latent targets at t, and the action chunk
+  a_t .. a_{t+k-1} with a mask that is False past the episode's end.
+
+Random-shift augmentation draws one shift per sample and applies it to every image of the sample
+(both frames, RGB and depth), so the modalities never drift apart.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from torch.utils.data import Dataset
+
+from unilact.data import depth as depth_norm
+from unilact.data.cache import FrameCache
+from unilact.errors import DatasetError
+
+ROLES_ALL = ("video", "demo")
+
+
+def select_episodes(cache: FrameCache, roles=ROLES_ALL, episodes=None) -> list[int]:
+    """Indices of the cache's episodes with a role in `roles` (and in `episodes`, if given)."""
+    keep = set(range(len(cache.episodes))) if episodes is None else set(episodes)
+    return [i for i, e in enumerate(cache.episodes) if e["role"] in roles and i in keep]
+
+
+def split_episodes(cache: FrameCache, holdout: float, seed: int = 0, roles=ROLES_ALL) -> tuple[list[int], list[int]]:
+    """-> (train, held-out) episode indices; per task, round(holdout * n) episodes (at least one
+    when the task has two or more) are held out."""
+    rng = np.random.default_rng(seed)
+    by_task: dict[str, list[int]] = {}
+    for i in select_episodes(cache, roles):
+        by_task.setdefault(cache.episodes[i]["task_name"], []).append(i)
+    train, held = [], []
+    for ids in by_task.values():
+        ids = list(rng.permutation(ids))
+        k = min(len(ids) - 1, max(1, round(holdout * len(ids)))) if holdout > 0 and len(ids) > 1 else 0
+        held += ids[:k]
+        train += ids[k:]
+    return sorted(int(i) for i in train), sorted(int(i) for i in held)
+
+
+def random_shift(images: list[np.ndarray], pad: int, rng: np.random.Generator) -> list[np.ndarray]:
+    """Shift every (T, H, W[, C]) array in `images` by one random (dy, dx) in [-pad, pad],
+    replicating the border (DrQ-style); the same shift for all, so RGB and depth stay aligned."""
+    if pad == 0:
+        return images
+    dy, dx = (int(v) for v in rng.integers(-pad, pad + 1, size=2))
+    return [_shift_axis(_shift_axis(im, dy, 1), dx, 2) for im in images]
+
+
+def _shift_axis(im: np.ndarray, d: int, axis: int) -> np.ndarray:
+    """out[i] = im[clip(i + d, 0, n - 1)] along `axis`, with slice copies (4x faster than indexing)."""
+    if d == 0:
+        return im
+    n, out = im.shape[axis], np.empty_like(im)
+
+    def at(a, b):
+        key = [slice(None)] * im.ndim
+        key[axis] = slice(a, b)
+        return tuple(key)
+
+    if d > 0:
+        out[at(0, n - d)] = im[at(d, n)]
+        out[at(n - d, n)] = im[at(n - 1, n)]
+    else:
+        out[at(-d, n)] = im[at(0, n + d)]
+        out[at(0, -d)] = im[at(0, 1)]
+    return out
+
+
+class _Windows(Dataset):
+    def __init__(self, cache: FrameCache, shift: int, seed: int):
+        self.cache, self.shift, self.seed, self.epoch = cache, shift, seed, 0
+
+    def set_epoch(self, epoch: int) -> None:
+        """New augmentation draws each epoch, still deterministic given (seed, epoch, index)."""
+        self.epoch = epoch
+
+    def _rng(self, i: int) -> np.random.Generator:
+        return np.random.default_rng((self.seed, self.epoch, i))
+
+
+class PairWindows(_Windows):
+    """Stage-1 samples: every t of the chosen episodes with t + H inside the same episode.
+
+    Item: rgb (2, 3, S, S) uint8 [o_t, o_{t+H}]; depth (2, 1, S, S) float32 in [0, 1] and
+    depth_valid (2, 1, S, S) bool when the cache has depth; actions (H, A) float32 = a_t..a_{t+H-1}
+    and has_actions (for latent-to-action probes only); episode, t (frame within the episode).
+    """
+
+    def __init__(self, cache: FrameCache, offset: int, roles=ROLES_ALL, episodes=None, shift: int = 0, seed: int = 0,
+                 invalid_fill: float = 1.0):  # fmt: skip
+        super().__init__(cache, shift, seed)
+        if offset < 1:
+            raise DatasetError(f"frame offset H={offset} must be >= 1")
+        self.offset, self.invalid_fill = offset, invalid_fill
+        starts = []
+        self.episode_ids = select_episodes(cache, roles, episodes)
+        for i in self.episode_ids:
+            e = cache.episodes[i]
+            starts.append(np.arange(e["start"], e["start"] + e["length"] - offset))
+        self.index = np.concatenate(starts) if starts else np.zeros(0, np.int64)  # global frame of o_t
+        self.frame_episode = cache.episode_of_frame()
+
+    def __len__(self) -> int:
+        return len(self.index)
+
+    def __getitem__(self, i: int) -> dict:
+        g = int(self.index[i])
+        pair = [g, g + self.offset]
+        images = [self.cache.rgb[pair]]  # (2, S, S, 3)
+        if self.cache.depth is not None:
+            images.append(self.cache.depth[pair])  # (2, S, S) codes
+        images = random_shift(images, self.shift, self._rng(i))
+        ep = int(self.frame_episode[g])
+        item = {
+            "rgb": torch.from_numpy(np.ascontiguousarray(images[0].transpose(0, 3, 1, 2))),
+            "actions": torch.from_numpy(np.array(self.cache.actions[g : g + self.offset])),
+            "has_actions": bool(self.cache.episodes[ep]["has_actions"]),
+            "episode": ep,
+            "t": g - self.cache.episodes[ep]["start"],
+        }
+        if self.cache.depth is not None:
+            codes = images[1][:, None]
+            item["depth"] = torch.from_numpy(depth_norm.decode(codes, self.invalid_fill))
+            item["depth_valid"] = torch.from_numpy(codes > 0)
+        return item
+
+
+class PolicyWindows(_Windows):
+    """Stage-2/3 samples: every t of the chosen episodes (with all `labels` defined at t, if any).
+
+    Item: rgb (3, S, S) uint8 = o_t; instruction str; latent targets {name: (tokens,) int64};
+    actions (k, A) float32 = a_t..a_{t+k-1}, zero-padded; action_mask (k,) bool (False = padding
+    or an episode without actions); episode, t.
+    """
+
+    def __init__(self, cache: FrameCache, chunk: int, roles=ROLES_ALL, episodes=None, labels=(), shift: int = 0,
+                 seed: int = 0):  # fmt: skip
+        super().__init__(cache, shift, seed)
+        self.chunk = chunk
+        self.label_names = list(labels)
+        self.labels = {}
+        for name in self.label_names:
+            arr = cache.labels(name)
+            if arr is None:
+                raise DatasetError(f"{cache.path}: no latent labels {name!r}; run `unilact label` first")
+            self.labels[name] = arr
+        self.episode_ids = select_episodes(cache, roles, episodes)
+        frames = [np.arange(cache.episodes[i]["start"], cache.episodes[i]["start"] + cache.episodes[i]["length"])
+                  for i in self.episode_ids]  # fmt: skip
+        index = np.concatenate(frames) if frames else np.zeros(0, np.int64)
+        for arr in self.labels.values():
+            index = index[(np.asarray(arr[index]) >= 0).all(axis=1)]
+        self.index = index
+        self.frame_episode = cache.episode_of_frame()
+
+    def __len__(self) -> int:
+        return len(self.index)
+
+    def __getitem__(self, i: int) -> dict:
+        g = int(self.index[i])
+        ep = int(self.frame_episode[g])
+        meta = self.cache.episodes[ep]
+        end = meta["start"] + meta["length"]
+        (rgb,) = random_shift([self.cache.rgb[g : g + 1]], self.shift, self._rng(i))
+        rgb = rgb[0]  # (S, S, 3)
+        n = min(self.chunk, end - g)
+        actions = np.zeros((self.chunk, self.cache.actions.shape[1]), np.float32)
+        actions[:n] = self.cache.actions[g : g + n]
+        mask = np.zeros(self.chunk, bool)
+        mask[:n] = meta["has_actions"]
+        return {
+            "rgb": torch.from_numpy(np.ascontiguousarray(rgb.transpose(2, 0, 1))),
+            "instruction": meta["instruction"],
+            "targets": {k: torch.from_numpy(np.asarray(v[g], np.int64)) for k, v in self.labels.items()},
+            "actions": torch.from_numpy(actions),
+            "action_mask": torch.from_numpy(mask),
+            "episode": ep,
+            "t": g - meta["start"],
+        }
