@@ -74,10 +74,10 @@ def cmd_validate(args) -> int:
         return 1
     print(format_summary(summary))
     if args.contact_sheet:
-        from unilact.data.lerobot import LeRobotDataset
+        from unilact.data.sources import open_dataset
         from unilact.data.viz import contact_sheet
 
-        print(f"  contact sheet: {contact_sheet(LeRobotDataset(args.path), args.contact_sheet)}")
+        print(f"  contact sheet: {contact_sheet(open_dataset(args.path), args.contact_sheet)}")
     return 0
 
 
@@ -87,6 +87,17 @@ def cmd_cache(args) -> int:
     cfg = _load(args, {"data.resolution": args.resolution}).data
     cache = build_cache(args.dataset, args.out, cfg, progress=not args.quiet)
     print(cache.describe())
+    return 0
+
+
+def cmd_depth(args) -> int:
+    from unilact.data.depth_fill import fill_depth
+
+    s = fill_depth(args.dataset, args.model, args.out, batch_size=args.batch_size, device=args.device,
+                   progress=not args.quiet)  # fmt: skip
+    kind = "metric" if s["is_metric"] else "relative (normalised per frame downstream)"
+    print(f"{s['out']}: {s['episodes']} episodes, {s['frames']} frames with {kind} depth "
+          f"in {s['seconds']:.1f} s ({s['frames_per_s']:.1f} frames/s)")  # fmt: skip
     return 0
 
 
@@ -120,6 +131,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     _add_config_args(p)
     p.set_defaults(func=cmd_cache)
+
+    p = sub.add_parser("depth", help="fill depth for an RGB-only dataset with Depth-Anything-V2 (local model dir)")
+    p.add_argument("--dataset", required=True, help="any supported dataset")
+    p.add_argument("--model", required=True, help="local Depth-Anything-V2 directory (transformers format)")
+    p.add_argument("--out", help="new LeRobot dataset (default: DATASET-depth beside it)")
+    p.add_argument("--batch-size", type=int, default=16)
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_depth)
     return parser
 
 

@@ -33,7 +33,7 @@ def validate_dataset(path: str | Path, **options) -> tuple[dict | None, list[str
         roles[ep.role] += 1
         tasks[ep.task] += 1
     if problems:
-        return None, problems
+        return None, list(dict.fromkeys(problems))  # a reader may report a problem in check() and again on decode
     summary = {
         "path": str(ds.root),
         "format": ds.format,

@@ -6,10 +6,11 @@ from pathlib import Path
 
 import numpy as np
 
-from unilact.data.lerobot import LeRobotDataset, atomic_path
+from unilact.data.lerobot import atomic_path
+from unilact.data.sources import EpisodeSource
 
 
-def contact_sheet(ds: LeRobotDataset, out: str | Path, max_tasks: int = 20) -> Path:
+def contact_sheet(ds: EpisodeSource, out: str | Path, max_tasks: int = 20) -> Path:
     """One row per task (its first episode): RGB then depth at the first, middle and last frame."""
     import matplotlib
 
@@ -18,7 +19,7 @@ def contact_sheet(ds: LeRobotDataset, out: str | Path, max_tasks: int = 20) -> P
 
     first_of_task: dict[str, int] = {}
     for i, meta in enumerate(ds.episodes):
-        first_of_task.setdefault(meta.get("task_name") or str(meta["tasks"][0]), i)
+        first_of_task.setdefault(meta["task_name"], i)
     rows = list(first_of_task.items())[:max_tasks]
     fig, axes = plt.subplots(len(rows), 6, figsize=(12, 2.1 * len(rows)), squeeze=False)
     for r, (task, i) in enumerate(rows):
