@@ -5,3 +5,16 @@ collect:
   camera: workspace
   resolution: 128
   workers: 2
+data:
+  resolution: 64          # the LAM and policy run at 64 px on this CPU (collected frames are 128 px)
+  frame_offset: 5
+  augment_shift: 3
+lam:
+  mode: unilarn
+  image_size: 64
+lam_train:
+  steps: 1500
+  batch_size: 32
+  lr: 3.0e-4
+  eval_every: 250
+  ckpt_every: 250

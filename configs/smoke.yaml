@@ -6,3 +6,22 @@ collect:
   resolution: 64
   max_steps: 150
   workers: 1
+data:
+  resolution: 32
+lam:
+  image_size: 32
+  patch: 8
+  fdm_patch: 8
+  width: 64
+  enc_width: 64
+  fdm_width: 64
+  codebook_size: 16
+  unified_codebook_size: 16
+  queries: 4
+lam_train:
+  steps: 20
+  batch_size: 8
+  eval_every: 10
+  ckpt_every: 10
+  log_every: 5
+  warmup_steps: 5

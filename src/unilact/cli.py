@@ -101,6 +101,42 @@ def cmd_depth(args) -> int:
     return 0
 
 
+def cmd_train_lam(args) -> int:
+    from unilact.train.stage1 import train_lam
+
+    cfg = _load(args, {"lam.mode": args.mode, "lam_train.steps": args.steps})
+    run = train_lam(args.dataset, args.out, cfg, progress=not args.quiet)
+    report = run / "lam_report.md"
+    print(f"{run}: stage-1 model in model.safetensors; report {report if report.exists() else '(not written)'}")
+    return 0
+
+
+def cmd_label(args) -> int:
+    from unilact.train.stage1 import label_dataset
+
+    cache = label_dataset(args.lam, args.dataset, batch_size=args.batch_size, progress=not args.quiet)
+    print(cache.describe())
+    return 0
+
+
+def cmd_info(args) -> int:
+    import torch
+
+    from unilact.models.blocks import count_parameters
+    from unilact.models.unilarn import UniLARN
+
+    cfg = _load(args, {})
+    print(f"preset {args.preset}:")
+    with torch.device("meta"):  # sizes only: no memory, no weights needed
+        lam = UniLARN(cfg.lam, unloaded_ok=True)
+    trainable, total = count_parameters(lam), count_parameters(lam, trainable_only=False)
+    print(f"  stage 1 UniLARN ({cfg.lam.mode}, encoder {cfg.lam.encoder}): {trainable / 1e6:.2f} M trainable, "
+          f"{(total - trainable) / 1e6:.2f} M frozen")  # fmt: skip
+    for name, part in (("IDM", lam.idm), ("FDM", lam.fdm)):
+        print(f"    {name}s: {count_parameters(part) / 1e6:.2f} M trainable")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="unilact", description="UniLACT: depth-aware latent actions for VLA policies")
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
@@ -140,6 +176,28 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--device", default="cpu")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_depth)
+
+    p = sub.add_parser("train-lam", help="stage 1: train the UniLARN latent action model (resumable)")
+    p.add_argument("--dataset", required=True, help="any supported dataset with RGB (and depth for depth modes)")
+    p.add_argument("--out", required=True, help="run directory (resumed when it holds a checkpoint)")
+    p.add_argument("--mode", help="unilarn | unified | rgb | depth | rgb+depth")
+    p.add_argument("--steps", type=int, help="optimiser steps")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    _add_config_args(p)
+    p.set_defaults(func=cmd_train_lam)
+
+    p = sub.add_parser(
+        "label", help="run a trained LAM once over a dataset; store z_rgb/z_depth/z_unified in its cache"
+    )
+    p.add_argument("--lam", required=True, help="run directory of `unilact train-lam`")
+    p.add_argument("--dataset", required=True)
+    p.add_argument("--batch-size", type=int, default=64)
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_label)
+
+    p = sub.add_parser("info", help="model sizes (trainable / frozen parameters) of a preset")
+    _add_config_args(p)
+    p.set_defaults(func=cmd_info)
     return parser
 
 

@@ -171,12 +171,132 @@ class DataConfig:
         return max(1, round(self.frame_offset_s * fps))
 
 
+LAM_MODES = ("unilarn", "unified", "rgb", "depth", "rgb+depth")
+
+
+@dataclass
+class LAMConfig:
+    """Stage 1, UniLARN (`unilact train-lam`); DESIGN.md §1.
+
+    Structure:
+        mode: `unilarn` (unified + modality-specific codes: the method), `unified` (one joint
+            latent, UniSkill-style), `rgb` (Moto-style RGB-only LAM), `depth`, `rgb+depth` (two
+            independent LAMs with their own codebooks).
+        queries: N, latent tokens per transition.
+        code_dim / codebook_size: the shared codebook C^s (RGB and depth); unified_codebook_size: C^u.
+    Image encoder (one per modality):
+        encoder: `vit` (a small ViT trained from scratch with the IDM; the cpu preset) or `mae`
+            (frozen MAE ViT from `mae_dir`, loaded with transformers; the paper preset).
+        mae_dir: local directory of a ViTMAE checkpoint (config.json + weights).
+        image_size: frames are resized to this before the encoder (224 for MAE).
+        patch, enc_width, enc_depth, enc_heads: the `vit` encoder.
+    IDM / FDM:
+        width, idm_depth, heads: the spatio-temporal IDM transformer.
+        fdm_width, fdm_depth, fdm_heads, fdm_patch: the per-modality forward-dynamics decoders.
+    Vector quantisation (vector-quantize-pytorch; the choice is measured in docs/stage1.md):
+        vq_ema: EMA codebook updates (True) or codebooks learned by the optimiser (False);
+        vq_decay: EMA decay of the codebooks; vq_kmeans_init: k-means init on the first batch;
+        vq_dead_code_ratio: codes whose EMA usage falls below this fraction of the mean are
+            restarted from current encoder outputs, all run long (synchronised across ranks);
+        vq_cosine: cosine-similarity lookup; commitment: commitment-loss weight.
+    """
+
+    mode: str = "unilarn"
+    queries: int = 8
+    code_dim: int = 32
+    codebook_size: int = 128
+    unified_codebook_size: int = 128
+    encoder: str = "vit"
+    mae_dir: str | None = None
+    image_size: int = 64
+    patch: int = 8
+    enc_width: int = 128
+    enc_depth: int = 2
+    enc_heads: int = 4
+    width: int = 128
+    idm_depth: int = 2
+    heads: int = 4
+    fdm_width: int = 128
+    fdm_depth: int = 2
+    fdm_heads: int = 4
+    fdm_patch: int = 8
+    vq_ema: bool = True
+    vq_decay: float = 0.95
+    vq_kmeans_init: bool = True
+    vq_dead_code_ratio: float = 0.1
+    vq_cosine: bool = False
+    commitment: float = 0.25
+
+    def __post_init__(self):
+        if self.mode not in LAM_MODES:
+            raise ConfigError(f"lam.mode={self.mode!r} is not one of {', '.join(LAM_MODES)}")
+        if self.encoder not in ("vit", "mae"):
+            raise ConfigError(f"lam.encoder={self.encoder!r} must be 'vit' or 'mae'")
+        for name in ("patch", "fdm_patch"):
+            if self.image_size % getattr(self, name):
+                raise ConfigError(
+                    f"lam.image_size={self.image_size} is not a multiple of lam.{name}={getattr(self, name)}"
+                )
+        for w, h, name in ((self.width, self.heads, "width"), (self.enc_width, self.enc_heads, "enc_width"),
+                           (self.fdm_width, self.fdm_heads, "fdm_width")):  # fmt: skip
+            if w % h:
+                raise ConfigError(f"lam.{name}={w} is not divisible by its heads={h}")
+        if not 0 <= self.vq_dead_code_ratio < 1 or not 0 < self.vq_decay < 1:
+            raise ConfigError(
+                f"lam.vq_dead_code_ratio={self.vq_dead_code_ratio} must be in [0, 1) and vq_decay={self.vq_decay} in (0, 1)"
+            )
+
+    @property
+    def modalities(self) -> tuple[str, ...]:
+        return {"rgb": ("rgb",), "depth": ("depth",)}.get(self.mode, ("rgb", "depth"))
+
+
+@dataclass
+class TrainConfig:
+    """One training stage's loop (shared by stages 1-3).
+
+    steps: optimiser steps; batch_size: the global batch (split over ranks); grad_accum: micro
+    batches per step; lr / weight_decay / warmup_steps: AdamW with linear warm-up then cosine
+    decay to lr * min_lr_ratio; grad_clip: max global grad norm (applied after backward);
+    eval_every / ckpt_every / log_every: in steps; holdout: fraction of episodes per task kept
+    for evaluation; seed; precision: `fp32` or `bf16` (autocast, GPU); compile: torch.compile.
+    """
+
+    steps: int = 2000
+    batch_size: int = 32
+    grad_accum: int = 1
+    lr: float = 3e-4
+    weight_decay: float = 1e-4
+    warmup_steps: int = 100
+    min_lr_ratio: float = 0.1
+    grad_clip: float = 1.0
+    eval_every: int = 250
+    ckpt_every: int = 250
+    log_every: int = 25
+    holdout: float = 0.15
+    seed: int = 0
+    precision: str = "fp32"
+    compile: bool = False
+
+    def __post_init__(self):
+        if self.steps < 1 or self.batch_size < 1 or self.grad_accum < 1:
+            raise ConfigError(
+                f"train.steps={self.steps}, batch_size={self.batch_size}, grad_accum={self.grad_accum} must be >= 1"
+            )
+        if self.precision not in ("fp32", "bf16"):
+            raise ConfigError(f"train.precision={self.precision!r} must be 'fp32' or 'bf16'")
+        if not 0 <= self.holdout < 1:
+            raise ConfigError(f"train.holdout={self.holdout} must be in [0, 1)")
+
+
 @dataclass
 class Config:
     """Everything one run needs; each section configures one stage."""
 
     collect: CollectConfig = field(default_factory=CollectConfig)
     data: DataConfig = field(default_factory=DataConfig)
+    lam: LAMConfig = field(default_factory=LAMConfig)
+    lam_train: TrainConfig = field(default_factory=TrainConfig)
 
 
 # ---------------------------------------------------------------- loading

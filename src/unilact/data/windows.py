@@ -77,7 +77,8 @@ class _Windows(Dataset):
         self.cache, self.shift, self.seed, self.epoch = cache, shift, seed, 0
 
     def set_epoch(self, epoch: int) -> None:
-        """New augmentation draws each epoch, still deterministic given (seed, epoch, index)."""
+        """New augmentation draws per epoch (the training loop passes its step), deterministic
+        given (seed, epoch, index)."""
         self.epoch = epoch
 
     def _rng(self, i: int) -> np.random.Generator:

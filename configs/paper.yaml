@@ -1,0 +1,34 @@
+# The paper's sizes (GPU). Fill in lam.mae_dir with a local MAE ViT-L/16 checkpoint directory.
+# Values the paper / official code state: MAE ViT-L/16 @ 224 frozen, IDM 4 x 768 (12 heads) with
+# 8 queries, C^s and C^u 128 x 32, ViT-B-style decoders (12 x 768, patch 16), H = 5 frames,
+# depth min-max normalised per frame. Training hyper-parameters of stage 1 are ours.
+data:
+  resolution: 224
+  frame_offset: 5
+  depth_norm: minmax
+  augment_shift: 8
+lam:
+  mode: unilarn
+  encoder: mae
+  mae_dir: null
+  image_size: 224
+  width: 768
+  idm_depth: 4
+  heads: 12
+  queries: 8
+  code_dim: 32
+  codebook_size: 128
+  unified_codebook_size: 128
+  fdm_width: 768
+  fdm_depth: 12
+  fdm_heads: 12
+  fdm_patch: 16
+lam_train:
+  steps: 100000
+  batch_size: 256
+  lr: 1.0e-4
+  warmup_steps: 2000
+  eval_every: 2000
+  ckpt_every: 2000
+  log_every: 50
+  precision: bf16

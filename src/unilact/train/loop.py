@@ -1,0 +1,267 @@
+"""The training loop every stage shares: flat, nanoGPT-style, resumable, DDP when launched by torchrun.
+
+A stage gives `train` a model whose `step_loss(batch)` returns (loss, logs), a Dataset, and hooks
+for evaluation and saving. The loop owns: the deterministic data order (a permutation per epoch
+from the seed, sharded over ranks), AdamW with warm-up + cosine decay, gradient accumulation,
+clipping after backward, non-finite loss detection, bf16 autocast on GPU, metrics.jsonl +
+TensorBoard, and checkpoints that resume the same run (model, optimiser, step, RNG states).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import os
+import time
+from collections.abc import Callable
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.distributed as dist
+from torch import nn
+from tqdm import tqdm
+
+from unilact.config import TrainConfig
+from unilact.data.lerobot import atomic_path
+from unilact.errors import UnilactError
+
+log = logging.getLogger(__name__)
+
+
+class NonFiniteLoss(UnilactError):
+    """A loss became NaN or inf; the run stops with the step and batch named."""
+
+
+# ---------------------------------------------------------------- distributed
+
+
+def setup_distributed() -> tuple[int, int, torch.device]:
+    """(rank, world, device) from torchrun's environment; one process when it is absent."""
+    if "WORLD_SIZE" not in os.environ or int(os.environ["WORLD_SIZE"]) == 1:
+        return 0, 1, torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    backend = "nccl" if torch.cuda.is_available() else "gloo"
+    if not dist.is_initialized():
+        dist.init_process_group(backend)
+    rank, world = dist.get_rank(), dist.get_world_size()
+    if torch.cuda.is_available():
+        local = int(os.environ.get("LOCAL_RANK", 0))
+        torch.cuda.set_device(local)
+        return rank, world, torch.device("cuda", local)
+    return rank, world, torch.device("cpu")
+
+
+def is_main() -> bool:
+    return not dist.is_initialized() or dist.get_rank() == 0
+
+
+# ---------------------------------------------------------------- schedule and batches
+
+
+def lr_at(step: int, cfg: TrainConfig) -> float:
+    if step < cfg.warmup_steps:
+        return cfg.lr * (step + 1) / cfg.warmup_steps
+    progress = (step - cfg.warmup_steps) / max(1, cfg.steps - cfg.warmup_steps)
+    return cfg.lr * (cfg.min_lr_ratio + (1 - cfg.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * min(1.0, progress))))
+
+
+def batch_indices(n: int, step: int, micro: int, cfg: TrainConfig, rank: int, world: int) -> np.ndarray:
+    """This rank's sample indices for micro-batch `micro` of optimiser step `step`.
+
+    Epoch e is a permutation of range(n) drawn from (seed, e); the global batch of a step is the
+    next `batch_size` entries (wrapping into the next epoch), split evenly over ranks."""
+    size = cfg.batch_size // cfg.grad_accum
+    idx: list[int] = []
+    pos = step * cfg.batch_size + micro * size
+    while len(idx) < size:
+        epoch, offset = divmod(pos, n)
+        perm = np.random.default_rng((cfg.seed, epoch)).permutation(n)
+        take = min(size - len(idx), n - offset)
+        idx.extend(perm[offset : offset + take])
+        pos += take
+    return np.asarray(idx)[rank::world]
+
+
+def collate(items: list[dict]) -> dict:
+    """Stack tensors, keep strings as lists, recurse into dicts."""
+    out = {}
+    for key in items[0]:
+        vals = [it[key] for it in items]
+        if isinstance(vals[0], torch.Tensor):
+            out[key] = torch.stack(vals)
+        elif isinstance(vals[0], dict):
+            out[key] = collate(vals)
+        elif isinstance(vals[0], (bool, int, float)):
+            out[key] = torch.tensor(vals)
+        else:
+            out[key] = vals
+    return out
+
+
+def to_device(batch, device: torch.device):
+    if isinstance(batch, torch.Tensor):
+        return batch.to(device, non_blocking=True)
+    if isinstance(batch, dict):
+        return {k: to_device(v, device) for k, v in batch.items()}
+    return batch
+
+
+def configure_optimizer(model: nn.Module, cfg: TrainConfig, device: torch.device) -> torch.optim.Optimizer:
+    """AdamW; every >= 2-D trainable tensor decays, biases / norms / embeddings-as-vectors do not."""
+    params = [p for p in model.parameters() if p.requires_grad]
+    decay = [p for p in params if p.dim() >= 2]
+    no_decay = [p for p in params if p.dim() < 2]
+    groups = [{"params": decay, "weight_decay": cfg.weight_decay}, {"params": no_decay, "weight_decay": 0.0}]
+    return torch.optim.AdamW(groups, lr=cfg.lr, betas=(0.9, 0.95), fused=device.type == "cuda")
+
+
+# ---------------------------------------------------------------- checkpoints
+
+
+def save_training_state(path: Path, model: nn.Module, optimizer, step: int, extra: dict) -> None:
+    """model (full state, buffers included: VQ usage counts), optimiser, step, RNG states; atomic."""
+    state = {
+        "model": model.state_dict(),
+        "optimizer": optimizer.state_dict(),
+        "step": step,
+        "torch_rng": torch.get_rng_state(),
+        "numpy_rng": np.random.get_state(),
+        "extra": extra,
+    }
+    if torch.cuda.is_available():
+        state["cuda_rng"] = torch.cuda.get_rng_state_all()
+    with atomic_path(path) as tmp:
+        torch.save(state, tmp)
+
+
+def load_training_state(path: Path, model: nn.Module, optimizer) -> int:
+    state = torch.load(path, map_location="cpu", weights_only=False)  # our own file, written by save_training_state
+    model.load_state_dict(state["model"])
+    optimizer.load_state_dict(state["optimizer"])
+    torch.set_rng_state(state["torch_rng"])
+    np.random.set_state(state["numpy_rng"])
+    if "cuda_rng" in state and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda_rng"])
+    return int(state["step"])
+
+
+# ---------------------------------------------------------------- the loop
+
+
+class MetricsLog:
+    """metrics.jsonl (appended, one JSON object per line) + TensorBoard scalars, rank 0 only."""
+
+    def __init__(self, run_dir: Path, resume_step: int):
+        self.path = run_dir / "metrics.jsonl"
+        self.writer = None
+        if not is_main():
+            return
+        if self.path.exists():  # drop lines past the checkpoint we resume from: they will be redone
+            lines = [
+                ln for ln in self.path.read_text().splitlines() if ln and json.loads(ln).get("step", 0) <= resume_step
+            ]
+            self.path.write_text("".join(ln + "\n" for ln in lines))
+        try:
+            from torch.utils.tensorboard import SummaryWriter
+
+            self.writer = SummaryWriter(str(run_dir / "tb"), purge_step=resume_step + 1)
+        except ImportError:  # tensorboard is optional
+            log.warning("tensorboard is not installed; writing metrics.jsonl only")
+
+    def write(self, step: int, values: dict) -> None:
+        if not is_main():
+            return
+        with self.path.open("a") as f:
+            f.write(json.dumps({"step": step, **values}) + "\n")
+        if self.writer:
+            for k, v in values.items():
+                if isinstance(v, (int, float)):
+                    self.writer.add_scalar(k, v, step)
+
+    def close(self) -> None:
+        if self.writer:
+            self.writer.close()
+
+
+def train(
+    model: nn.Module,
+    dataset,
+    cfg: TrainConfig,
+    run_dir: Path,
+    step_loss: Callable[[nn.Module, dict], tuple[torch.Tensor, dict]],
+    evaluate: Callable[[nn.Module, int], dict] | None = None,
+    on_save: Callable[[nn.Module, int], None] | None = None,
+    progress: bool = True,
+    stop_after: int | None = None,
+) -> nn.Module:
+    """Train `model` for cfg.steps optimiser steps, resuming from run_dir/checkpoints/last.pt.
+
+    `stop_after` ends the call early at that step (after saving), as an interruption would; the
+    tests use it to check that resuming reproduces an uninterrupted run."""
+    rank, world, device = setup_distributed()
+    if cfg.batch_size % (world * cfg.grad_accum):
+        raise UnilactError(
+            f"train.batch_size={cfg.batch_size} is not divisible by world size {world} x grad_accum {cfg.grad_accum}"
+        )
+    torch.manual_seed(cfg.seed)
+    model.to(device)
+    optimizer = configure_optimizer(model, cfg, device)
+    ckpt = run_dir / "checkpoints" / "last.pt"
+    step = load_training_state(ckpt, model, optimizer) if ckpt.is_file() else 0
+    if step:
+        log.info("resuming %s at step %d", run_dir, step)
+    ddp = torch.nn.parallel.DistributedDataParallel(model) if world > 1 else model
+    train_model = torch.compile(ddp) if cfg.compile else ddp
+    metrics = MetricsLog(run_dir, step)
+    autocast = torch.autocast(device.type, dtype=torch.bfloat16, enabled=cfg.precision == "bf16")
+    bar = tqdm(total=cfg.steps, initial=step, desc=run_dir.name, unit="step", disable=not (progress and is_main()),
+               dynamic_ncols=True)  # fmt: skip
+    t0, seen = time.perf_counter(), 0
+    while step < cfg.steps:
+        for group in optimizer.param_groups:
+            group["lr"] = lr_at(step, cfg)
+        model.train()
+        logs_acc: dict[str, float] = {}
+        if hasattr(dataset, "set_epoch"):  # augmentation draws depend on the step: resumable, never repeated
+            dataset.set_epoch(step)
+        for micro in range(cfg.grad_accum):
+            idx = batch_indices(len(dataset), step, micro, cfg, rank, world)
+            batch = to_device(collate([dataset[int(i)] for i in idx]), device)
+            with autocast:
+                loss, logs = step_loss(train_model, batch)
+            if not torch.isfinite(loss):
+                raise NonFiniteLoss(
+                    f"{run_dir}: loss is {loss.item()} at step {step}, micro-batch {micro} (samples {idx[:8].tolist()}...)"
+                )
+            (loss / cfg.grad_accum).backward()
+            for k, v in logs.items():
+                logs_acc[k] = logs_acc.get(k, 0.0) + float(v) / cfg.grad_accum
+            seen += len(idx) * world
+        grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)  # after backward
+        optimizer.step()
+        optimizer.zero_grad(set_to_none=True)
+        step += 1
+        bar.update(1)
+        if step % cfg.log_every == 0 or step == cfg.steps:
+            rate = seen / (time.perf_counter() - t0)
+            metrics.write(step, {**{f"train/{k}": v for k, v in logs_acc.items()}, "train/lr": lr_at(step - 1, cfg),
+                                 "train/grad_norm": float(grad_norm), "train/samples_per_s": rate})  # fmt: skip
+            bar.set_postfix(loss=f"{logs_acc.get('loss', float('nan')):.4f}", sps=f"{rate:.0f}")
+        if evaluate and (step % cfg.eval_every == 0 or step == cfg.steps):
+            model.eval()
+            values = evaluate(model, step)
+            metrics.write(step, {f"eval/{k}": v for k, v in values.items()})
+        if step % cfg.ckpt_every == 0 or step == cfg.steps or step == stop_after:
+            if is_main():
+                save_training_state(ckpt, model, optimizer, step, {"train": asdict(cfg)})
+                if on_save:
+                    on_save(model, step)
+            if world > 1:
+                dist.barrier()
+        if step == stop_after:
+            break
+    bar.close()
+    metrics.close()
+    return model

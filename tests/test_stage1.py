@@ -1,0 +1,233 @@
+"""Stage 1 (UniLARN): modes, learning, checkpoints, resume, DDP over gloo, labelling."""
+
+import json
+import os
+import socket
+
+import numpy as np
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from test_lerobot import make_episode, write_dataset
+from unilact.config import Config, DataConfig, LAMConfig, TrainConfig
+from unilact.errors import ConfigError
+from unilact.models.unilarn import UniLARN
+from unilact.train.stage1 import label_dataset, load_lam, train_lam
+
+TINY = dict(image_size=32, patch=8, fdm_patch=8, width=32, enc_width=32, fdm_width=32, heads=2, enc_heads=2,
+            fdm_heads=2, idm_depth=1, enc_depth=1, fdm_depth=1, queries=4, codebook_size=16,
+            unified_codebook_size=16)  # fmt: skip
+
+
+def tiny_cfg(mode="unilarn", steps=6, **train) -> Config:
+    return Config(
+        data=DataConfig(resolution=32, frame_offset=2, augment_shift=2),
+        lam=LAMConfig(mode=mode, **TINY),
+        lam_train=TrainConfig(
+            steps=steps, batch_size=8, warmup_steps=2, eval_every=3, ckpt_every=3, log_every=1, holdout=0.34, **train
+        ),  # fmt: skip
+    )
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    rng = np.random.default_rng(0)
+    eps = [make_episode(rng, t=18, index=i, role=("demo", "video")[i % 2]) for i in range(4)]
+    return write_dataset(tmp_path_factory.mktemp("s1") / "ds", eps)
+
+
+@pytest.mark.parametrize("mode, codes", [("unilarn", {"rgb", "depth", "unified"}), ("unified", {"unified"}),
+                                          ("rgb", {"rgb"}), ("depth", {"depth"}), ("rgb+depth", {"rgb", "depth"})])  # fmt: skip
+def test_modes_produce_their_codes(mode, codes):
+    torch.manual_seed(0)
+    model = UniLARN(LAMConfig(mode=mode, **TINY))
+    o_t = {"rgb": torch.rand(3, 3, 32, 32), "depth": torch.rand(3, 1, 32, 32)}
+    out = model(o_t, {k: v.flip(0) for k, v in o_t.items()})
+    assert set(out["codes"]) == codes == set(model.code_names)
+    assert all(c.shape == (3, 4) and c.max() < 16 for c in out["codes"].values())
+    assert set(out["recon"]) == set(model.modalities)
+    out["loss"].backward()
+    # the decoder reaches the IDM: some IDM weight has a gradient (no loss computed under no_grad)
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in model.idm.parameters())
+
+
+def test_shared_codebook_is_one_module_for_both_modalities():
+    model = UniLARN(LAMConfig(mode="unilarn", **TINY))
+    books = [m for m in model.modules() if type(m).__name__ == "VectorQuantize"]
+    assert len(books) == 2  # shared C^s + unified C^u; no per-modality codebooks
+    assert UniLARN(LAMConfig(mode="rgb+depth", **TINY)).codebooks["rgb"] is not None
+
+
+def test_untrained_decoder_copies_o_t_and_training_beats_copy():
+    torch.manual_seed(0)
+    model = UniLARN(LAMConfig(mode="rgb", **TINY))
+    x = torch.rand(8, 3, 32, 32)
+    y = x.roll(shifts=3, dims=-1)  # a consistent "motion"
+    out = model({"rgb": x}, {"rgb": y})
+    torch.testing.assert_close(out["recon"]["rgb"], x)
+    copy = torch.nn.functional.mse_loss(x, y).item()
+    opt = torch.optim.AdamW(model.parameters(), lr=3e-3)
+    for _ in range(60):
+        loss = model({"rgb": x}, {"rgb": y})["loss"]
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    assert model({"rgb": x}, {"rgb": y})["mse"]["rgb"].item() < 0.6 * copy
+
+
+def test_train_save_load_and_report(dataset, tmp_path):
+    run = train_lam(dataset, tmp_path / "run", tiny_cfg(steps=6), progress=False)
+    meta = json.loads((run / "config.json").read_text())
+    assert meta["type"] == "unilarn" and meta["frame_offset"] == 2 and meta["step"] == 6
+    model, _ = load_lam(run)
+    reloaded = load_file(str(run / "model.safetensors"))
+    assert all(torch.equal(model.state_dict()[k], v) for k, v in reloaded.items())
+    report = (run / "lam_report.md").read_text()
+    assert "copy o_t" in report and "R² shuffled" in report
+    quality = json.loads((run / "lam_quality.json").read_text())
+    assert set(quality["usage"]) == {"rgb", "depth", "unified", "shared"}
+    rows = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in rows if "train/loss" in r] == list(range(1, 7))
+    assert any("eval/active_unified" in r for r in rows)
+    assert (run / "tb").is_dir() and (run / "lam_recon.png").is_file()
+
+
+def test_resume_reproduces_an_uninterrupted_run(dataset, tmp_path):
+    full = train_lam(dataset, tmp_path / "full", tiny_cfg(steps=6), progress=False)
+    part = tmp_path / "part"
+    train_lam(dataset, part, tiny_cfg(steps=6), progress=False, stop_after=3)  # "killed" after step 3
+    assert json.loads((part / "config.json").read_text())["step"] == 3
+    train_lam(dataset, part, tiny_cfg(steps=6), progress=False)
+    a, b = load_file(str(full / "model.safetensors")), load_file(str(part / "model.safetensors"))
+    assert a.keys() == b.keys()
+    for k in a:  # weights and VQ state (codebooks, EMA usage counts) are the same
+        torch.testing.assert_close(a[k], b[k], rtol=0, atol=0, msg=k)
+    la = [json.loads(x)["train/loss"] for x in (full / "metrics.jsonl").read_text().splitlines() if "train/loss" in x]
+    lb = [json.loads(x)["train/loss"] for x in (part / "metrics.jsonl").read_text().splitlines() if "train/loss" in x]
+    assert la == lb
+
+
+def test_run_dir_guard(dataset, tmp_path):
+    foreign = tmp_path / "foreign"
+    foreign.mkdir()
+    (foreign / "x.txt").write_text("keep")
+    with pytest.raises(ConfigError, match="not a unilact run directory"):
+        train_lam(dataset, foreign, tiny_cfg(), progress=False)
+    run = train_lam(dataset, tmp_path / "r", tiny_cfg(steps=3), progress=False)
+    with pytest.raises(ConfigError, match="different lam settings"):
+        train_lam(dataset, run, tiny_cfg(mode="rgb", steps=3), progress=False)
+
+
+def test_label_writes_codes_for_every_pair(dataset, tmp_path):
+    run = train_lam(dataset, tmp_path / "run", tiny_cfg(steps=3), progress=False)
+    cache = label_dataset(run, dataset, batch_size=16, progress=False)
+    assert cache.label_names() == ["z_depth", "z_rgb", "z_unified"]
+    z = np.asarray(cache.labels("z_unified"))
+    for e in cache.episodes:
+        seg = z[e["start"] : e["start"] + e["length"]]
+        assert (seg[:-2] >= 0).all() and (seg[:-2] < 16).all()  # every t with t + H inside
+        assert (seg[-2:] == -1).all()  # the last H frames have no pair
+    model, _ = load_lam(run)
+    from unilact.data.windows import PairWindows
+    from unilact.train.loop import collate
+    from unilact.train.stage1 import pair_inputs
+
+    pairs = PairWindows(cache, 2)
+    codes = model.encode(*pair_inputs(collate([pairs[5]]), model.modalities))
+    assert codes["unified"][0].tolist() == z[pairs.index[5]].tolist()
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_ddp_two_cpu_processes(dataset, tmp_path):
+    """Stage 1 as 2 gloo processes: it runs, and every rank holds the same codebook state."""
+    import torch.multiprocessing as mp
+
+    out = tmp_path / "ddp"
+    mp.spawn(_ddp_check, args=(2, _free_port(), str(dataset), str(out)), nprocs=2, join=True)
+    assert (out / "model.safetensors").is_file()
+    for name in ("shared_codebook", "unified_codebook"):
+        a = torch.load(out / f"{name}.rank0.pt")
+        b = torch.load(out / f"{name}.rank1.pt")
+        for k in a:
+            torch.testing.assert_close(a[k], b[k], rtol=0, atol=0, msg=f"{name}.{k} differs across ranks")
+
+
+def _ddp_check(rank, world, port, dataset, out):
+    from pathlib import Path
+
+    from unilact.train import stage1
+
+    os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), WORLD_SIZE=str(world), RANK=str(rank),
+                      LOCAL_RANK=str(rank))  # fmt: skip
+    torch.set_num_threads(1)
+    captured = {}
+    original = stage1.train
+
+    def capture(model, *args, **kwargs):
+        captured["model"] = original(model, *args, **kwargs)
+        return captured["model"]
+
+    stage1.train = capture
+    try:
+        stage1.train_lam(Path(dataset), Path(out), tiny_cfg(steps=4), progress=False)
+    finally:
+        stage1.train = original
+    model = captured["model"]
+    for name in ("shared_codebook", "unified_codebook"):
+        state = {k: v.clone() for k, v in getattr(model, name).state_dict().items()}
+        torch.save(state, Path(out) / f"{name}.rank{rank}.pt")
+    torch.distributed.barrier()
+    torch.distributed.destroy_process_group()
+
+
+@pytest.fixture(scope="module")
+def tiny_mae(tmp_path_factory):
+    """A randomly initialised ViTMAE of the class the paper preset loads, saved like a checkpoint."""
+    from transformers import ViTMAEConfig, ViTMAEModel
+
+    path = tmp_path_factory.mktemp("mae")
+    torch.manual_seed(0)
+    ViTMAEModel(ViTMAEConfig(hidden_size=32, num_hidden_layers=1, num_attention_heads=2, intermediate_size=64,
+                             image_size=32, patch_size=8)).save_pretrained(path)  # fmt: skip
+    return path
+
+
+def test_mae_encoder_is_frozen_shared_and_not_saved(tiny_mae, tmp_path):
+    from unilact.train.stage1 import save_lam
+
+    cfg = LAMConfig(mode="unilarn", encoder="mae", mae_dir=str(tiny_mae), **TINY)
+    model = UniLARN(cfg)
+    assert model.idm["rgb"].encoder is model.idm["depth"].encoder  # one frozen MAE for RGB and depth
+    assert not any(p.requires_grad for p in model.idm["rgb"].encoder.parameters())
+    o = {"rgb": torch.rand(2, 3, 32, 32), "depth": torch.rand(2, 1, 32, 32)}
+    feats = model.idm["rgb"].encoder(o["rgb"])
+    assert feats.shape == (2, 1 + 16, 32)  # CLS + 4x4 patches, in raster order (no shuffling)
+    again = model.idm["rgb"].encoder(o["rgb"])
+    torch.testing.assert_close(feats, again)
+    model(o, o)["loss"].backward()
+    saved = model.trainable_state_dict()
+    assert not any(".encoder." in k for k in saved) and saved
+    save_lam(model, tmp_path, {"frame_offset": 1})
+    loaded, _ = load_lam(tmp_path)
+    torch.testing.assert_close(loaded.idm["depth"].encoder(o["depth"]), model.idm["depth"].encoder(o["depth"]))
+
+
+def test_mae_missing_dir_is_a_config_error(tmp_path):
+    with pytest.raises(ConfigError, match="no config.json"):
+        UniLARN(LAMConfig(encoder="mae", mae_dir=str(tmp_path), **TINY))
+    with pytest.raises(ConfigError, match="needs lam.mae_dir"):
+        UniLARN(LAMConfig(encoder="mae", **TINY))
+
+
+def test_info_paper_preset(capsys):
+    from unilact.cli import main
+
+    assert main(["info", "--preset", "paper"]) == 0
+    out = capsys.readouterr().out
+    assert "stage 1 UniLARN (unilarn, encoder mae): 230.40 M trainable, 303.30 M frozen" in out
