@@ -42,6 +42,7 @@ def test_collect_writes_a_valid_dataset(dataset):
     for ep in ds:
         assert ep.success[-1] and ep.rgb.shape[1:] == (32, 32, 3) and ep.depth.shape[1:] == (32, 32)
         assert ep.actions.shape[1] == 4 and ep.states.shape[1] == 39
+        assert np.abs(ep.actions).max() <= 1.0  # the executed (clipped) action, not the expert's raw output
         train = ds.extra["instructions"][ep.task]["train"]
         assert ep.instruction in train and ep.instruction not in ds.extra["instructions"][ep.task]["held_out"]
 

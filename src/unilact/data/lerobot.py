@@ -504,6 +504,12 @@ class LeRobotDataset(EpisodeSource):
     def _size(self, key: str) -> tuple[int, int]:
         return tuple(self.features[key]["shape"][:2])
 
+    @property
+    def depth_is_metric(self) -> bool:
+        """Datasets written by `unilact depth` from a relative model say `is_metric: false`."""
+        info = self.features.get(self.depth_key, {}).get("info") or {} if self.depth_key else {}
+        return bool(info.get("is_metric", True))
+
     def modalities(self) -> dict[str, str | None]:
         rgb = self.features[self.rgb_key]
         h, w = rgb["shape"][:2]

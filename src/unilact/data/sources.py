@@ -42,12 +42,8 @@ class EpisodeSource:
 
     @property
     def depth_is_metric(self) -> bool:
-        """False when depth is known only up to scale (e.g. predicted by a relative depth model).
-
-        LeRobot-style sources say so with `is_metric: false` in the depth feature's info."""
-        features = getattr(self, "features", None) or {}
-        info = features.get(getattr(self, "depth_key", None) or "", {}).get("info") or {}
-        return bool(info.get("is_metric", True))
+        """False when depth is known only up to scale (e.g. predicted by a relative depth model)."""
+        return True
 
     def check(self) -> list[str]:
         """Problems visible from the metadata alone (no frame decoding); [] when consistent."""

@@ -109,6 +109,12 @@ def ridge_r2(x_train, y_train, x_test, y_test, lam: float = 1.0) -> float:
     return float(np.mean(1 - ss_res / ss_tot))
 
 
+def _with_actions(windows) -> np.ndarray:
+    """Window indices whose episode has actions (read from the episode table, not the frames)."""
+    has = np.array([e["has_actions"] for e in windows.cache.episodes])
+    return np.flatnonzero(has[windows.frame_episode[windows.index]])
+
+
 def probe(model, train_windows, val_windows, max_train: int = 4000, seed: int = 0) -> dict:
     """R² of latent -> mean action, per code name, against the same probe on shuffled latents."""
     rng = np.random.default_rng(seed)
@@ -217,7 +223,10 @@ def _plot_grid(model, windows, eval_idx, path: Path, n: int = 6) -> None:
     for r, (label, imgs) in enumerate(rows):
         for c in range(n):
             im = imgs[c].permute(1, 2, 0).numpy()
-            axes[r, c].imshow(im if im.shape[-1] == 3 else im[..., 0], cmap=None if im.shape[-1] == 3 else "turbo_r")
+            if im.shape[-1] == 3:
+                axes[r, c].imshow(im)
+            else:  # depth: one fixed scale, so prediction and target compare
+                axes[r, c].imshow(im[..., 0], cmap="turbo_r", vmin=0, vmax=1)
             axes[r, c].set_xticks([])
             axes[r, c].set_yticks([])
         axes[r, 0].set_ylabel(label, fontsize=8)

@@ -185,7 +185,9 @@ class TaskEnv:
         return state, bool(info["success"])
 
     def expert_action(self, state: np.ndarray) -> np.ndarray:
-        return np.asarray(self.expert.get_action(state), dtype=np.float32)
+        """The scripted expert's action clipped to the action space [-1, 1]: the experts' gains
+        produce values up to ~10, which the env clips anyway, so this is what actually executes."""
+        return np.clip(np.asarray(self.expert.get_action(state), dtype=np.float32), -1.0, 1.0)
 
     def render(self) -> tuple[np.ndarray, np.ndarray]:
         return self.camera.render(self.env.data)
