@@ -221,9 +221,9 @@ class LAMConfig:
     fdm_heads: int = 4
     fdm_patch: int = 8
     vq_ema: bool = True
-    vq_decay: float = 0.95
+    vq_decay: float = 0.8
     vq_kmeans_init: bool = True
-    vq_dead_code_ratio: float = 0.1
+    vq_dead_code_ratio: float = 0.2
     vq_cosine: bool = False
     commitment: float = 0.25
 
