@@ -9,7 +9,6 @@ source and, for a misspelling, the nearest valid key.
 from __future__ import annotations
 
 import dataclasses
-import difflib
 import os
 import types
 import typing
@@ -19,7 +18,7 @@ from typing import Any
 
 import yaml
 
-from unilact.errors import ConfigError
+from unilact.errors import ConfigError, did_you_mean
 
 # The MT10 split used by default (DESIGN.md §4): demos of these tasks feed stage 3; the other
 # tasks appear only as action-free video. drawer-close and window-close are the reverse motions of
@@ -329,7 +328,7 @@ def _read_preset(preset: str, seen: tuple[str, ...]) -> dict:
         path = config_dir() / f"{preset}.yaml"
     if not path.is_file():
         names = preset_names()
-        raise ConfigError(f"unknown preset {preset!r}{_nearest(preset, names)} (presets: {', '.join(names)})")
+        raise ConfigError(f"unknown preset {preset!r}{did_you_mean(preset, names)} (presets: {', '.join(names)})")
     if str(path) in seen:
         raise ConfigError(f"{path}: 'extends' makes a cycle: {' -> '.join(seen)}")
     try:
@@ -360,11 +359,6 @@ def _set_dotted(raw: dict, key: str, value: Any, source: str) -> None:
     node[parts[-1]] = value
 
 
-def _nearest(name: str, choices) -> str:
-    close = difflib.get_close_matches(name, list(choices), n=1, cutoff=0.5)
-    return f" (did you mean {close[0]!r}?)" if close else ""
-
-
 def from_dict(cls: type, data: Any, source: str, prefix: str = ""):
     """Build dataclass `cls` from a mapping, rejecting unknown keys and ill-typed values."""
     if not isinstance(data, dict):
@@ -375,7 +369,7 @@ def from_dict(cls: type, data: Any, source: str, prefix: str = ""):
     for key, value in data.items():
         if key not in names:
             full = [prefix + n for n in names]
-            raise ConfigError(f"{source}: unknown key {prefix + key!r}{_nearest(prefix + key, full)}")
+            raise ConfigError(f"{source}: unknown key {prefix + key!r}{did_you_mean(prefix + key, full)}")
         kwargs[key] = _coerce(hints[key], value, source, prefix + key)
     try:
         return cls(**kwargs)

@@ -6,7 +6,6 @@ explained in `docs/camera.md`.
 
 from __future__ import annotations
 
-import difflib
 import os
 from dataclasses import dataclass
 
@@ -17,7 +16,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import mujoco  # noqa: E402
 
-from unilact.errors import ConfigError, UnilactError  # noqa: E402
+from unilact.errors import ConfigError, UnilactError, did_you_mean  # noqa: E402
 
 MT10 = (
     "reach-v3",
@@ -59,11 +58,6 @@ BUILTIN_CAMERAS = ("corner", "corner2", "corner3", "corner4", "topview", "behind
 CAMERAS = tuple(VIEWS) + BUILTIN_CAMERAS
 
 
-def _nearest(name: str, choices) -> str:
-    close = difflib.get_close_matches(name, list(choices), n=1)
-    return f"; did you mean {close[0]!r}?" if close else ""
-
-
 def resolve_tasks(spec: str | list[str] | tuple[str, ...]) -> list[str]:
     """`mt10`, a comma-separated string or a list of task names -> validated v3 task names."""
     from metaworld.env_dict import ALL_V3_ENVIRONMENTS
@@ -76,7 +70,7 @@ def resolve_tasks(spec: str | list[str] | tuple[str, ...]) -> list[str]:
             continue
         name = raw if raw.endswith("-v3") else raw + "-v3"
         if name not in ALL_V3_ENVIRONMENTS:
-            raise ConfigError(f"unknown Meta-World task {raw!r}{_nearest(name, ALL_V3_ENVIRONMENTS)}")
+            raise ConfigError(f"unknown Meta-World task {raw!r}{did_you_mean(name, ALL_V3_ENVIRONMENTS)}")
         tasks.append(name)
     if not tasks:
         raise ConfigError("no tasks given")
@@ -85,7 +79,7 @@ def resolve_tasks(spec: str | list[str] | tuple[str, ...]) -> list[str]:
 
 def check_camera(name: str) -> str:
     if name not in CAMERAS:
-        raise ConfigError(f"unknown camera {name!r}{_nearest(name, CAMERAS)}; choose one of {', '.join(CAMERAS)}")
+        raise ConfigError(f"unknown camera {name!r}{did_you_mean(name, CAMERAS)}; choose one of {', '.join(CAMERAS)}")
     return name
 
 
