@@ -20,6 +20,9 @@ def test_overrides_are_typed():
     assert cfg.collect.action_noise_std == pytest.approx(0.1)
     assert cfg.collect.tasks == ["reach", "push"]
     assert isinstance(load_config("cpu", ["collect.action_noise_std=1"]).collect.action_noise_std, float)
+    assert load_config("cpu", ["lam_train.lr=1e-4"]).lam_train.lr == pytest.approx(1e-4)  # YAML 1.1 string
+    with pytest.raises(ConfigError, match="lam_train.lr='fast'"):
+        load_config("cpu", ["lam_train.lr=fast"])
 
 
 def test_misspelt_key_names_nearest():
