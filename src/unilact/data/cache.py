@@ -72,8 +72,8 @@ def _settings(cfg: DataConfig, src: EpisodeSource) -> dict:
     return {
         "version": CACHE_VERSION,
         "resolution": cfg.resolution,
-        "rgb_key": getattr(src, "rgb_key", cfg.rgb_key),
-        "depth_key": getattr(src, "depth_key", cfg.depth_key),
+        "rgb_key": src.rgb_key,
+        "depth_key": src.depth_key,
         "depth_norm": mode,
         "depth_near": cfg.depth_near,
         "depth_far": cfg.depth_far,

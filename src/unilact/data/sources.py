@@ -21,6 +21,8 @@ class EpisodeSource:
     fps: float
     format: str
     episodes: list[dict]
+    rgb_key: str  # the camera read as RGB
+    depth_key: str | None  # the depth camera, None when the source has none
 
     def __len__(self) -> int:
         return len(self.episodes)

@@ -73,8 +73,10 @@ def _shift_axis(im: np.ndarray, d: int, axis: int) -> np.ndarray:
 
 
 class _Windows(Dataset):
-    def __init__(self, cache: FrameCache, shift: int, seed: int):
+    def __init__(self, cache: FrameCache, roles, episodes, shift: int, seed: int):
         self.cache, self.shift, self.seed, self.epoch = cache, shift, seed, 0
+        self.episode_ids = select_episodes(cache, roles, episodes)
+        self.frame_episode = cache.episode_of_frame()  # (N,) episode of every cached frame
 
     def set_epoch(self, epoch: int) -> None:
         """New augmentation draws per epoch (the training loop passes its step), deterministic
@@ -95,17 +97,15 @@ class PairWindows(_Windows):
 
     def __init__(self, cache: FrameCache, offset: int, roles=ROLES_ALL, episodes=None, shift: int = 0, seed: int = 0,
                  invalid_fill: float = 1.0):  # fmt: skip
-        super().__init__(cache, shift, seed)
+        super().__init__(cache, roles, episodes, shift, seed)
         if offset < 1:
             raise DatasetError(f"frame offset H={offset} must be >= 1")
         self.offset, self.invalid_fill = offset, invalid_fill
         starts = []
-        self.episode_ids = select_episodes(cache, roles, episodes)
         for i in self.episode_ids:
             e = cache.episodes[i]
             starts.append(np.arange(e["start"], e["start"] + e["length"] - offset))
         self.index = np.concatenate(starts) if starts else np.zeros(0, np.int64)  # global frame of o_t
-        self.frame_episode = cache.episode_of_frame()
 
     def __len__(self) -> int:
         return len(self.index)
@@ -142,7 +142,7 @@ class PolicyWindows(_Windows):
 
     def __init__(self, cache: FrameCache, chunk: int, roles=ROLES_ALL, episodes=None, labels=(), shift: int = 0,
                  seed: int = 0):  # fmt: skip
-        super().__init__(cache, shift, seed)
+        super().__init__(cache, roles, episodes, shift, seed)
         self.chunk = chunk
         self.label_names = list(labels)
         self.labels = {}
@@ -151,14 +151,12 @@ class PolicyWindows(_Windows):
             if arr is None:
                 raise DatasetError(f"{cache.path}: no latent labels {name!r}; run `unilact label` first")
             self.labels[name] = arr
-        self.episode_ids = select_episodes(cache, roles, episodes)
         frames = [np.arange(cache.episodes[i]["start"], cache.episodes[i]["start"] + cache.episodes[i]["length"])
                   for i in self.episode_ids]  # fmt: skip
         index = np.concatenate(frames) if frames else np.zeros(0, np.int64)
         for arr in self.labels.values():
             index = index[(np.asarray(arr[index]) >= 0).all(axis=1)]
         self.index = index
-        self.frame_episode = cache.episode_of_frame()
 
     def __len__(self) -> int:
         return len(self.index)

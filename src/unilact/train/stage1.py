@@ -14,7 +14,7 @@ import yaml
 from safetensors.torch import load_file, save_file
 
 from unilact.config import Config, LAMConfig
-from unilact.data.cache import FrameCache, build_cache
+from unilact.data.cache import FrameCache, build_cache, default_cache_dir
 from unilact.data.lerobot import atomic_path, write_json_atomic
 from unilact.data.windows import PairWindows, split_episodes
 from unilact.errors import ConfigError, UnilactError
@@ -91,10 +91,11 @@ def train_lam(
     _, world, _ = setup_distributed()
     if is_main():  # one rank checks the run directory and builds the cache; the others then open it
         _check_run_dir(out, cfg)
-        build_cache(dataset, None, cfg.data, progress=progress)
+        cache = build_cache(dataset, None, cfg.data, progress=progress)
     if world > 1:
         torch.distributed.barrier()
-    cache = build_cache(dataset, None, cfg.data, progress=False)
+    if not is_main():
+        cache = FrameCache(default_cache_dir(dataset))
     h = cfg.data.offset_frames(cache.fps)
     if cfg.lam.image_size > cache.resolution:
         log.warning(
