@@ -18,3 +18,22 @@ lam_train:
   lr: 3.0e-4
   eval_every: 250
   ckpt_every: 250
+policy:
+  visual_pool: 4          # 8 x 8 patches of o_t pooled to 4 x 4 visual tokens: 2-3x cheaper steps on CPU
+  width: 256
+  depth: 4
+  heads: 4
+  image_size: 64
+  patch: 8
+pretrain:
+  steps: 1500
+  batch_size: 32
+  lr: 3.0e-4
+  eval_every: 250
+  ckpt_every: 250
+finetune:
+  steps: 1500
+  batch_size: 32
+  lr: 3.0e-4
+  eval_every: 250
+  ckpt_every: 250

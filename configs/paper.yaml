@@ -32,3 +32,35 @@ lam_train:
   ckpt_every: 2000
   log_every: 50
   precision: bf16
+# Stages 2-3: GPT-2-sized policy (12 x 768, 12 heads) over frozen T5-base text features and frozen
+# MAE ViT-L/16 patch features of o_t. Fill in policy.text_dir (local T5-base) and policy.mae_dir.
+policy:
+  text_encoder: t5
+  text_dir: null
+  text_tokens: 32
+  encoder: mae
+  mae_dir: null
+  image_size: 224
+  patch: 16
+  width: 768
+  depth: 12
+  heads: 12
+  mlp_hidden: 768
+pretrain:
+  steps: 100000
+  batch_size: 256
+  lr: 1.0e-4
+  warmup_steps: 2000
+  eval_every: 2000
+  ckpt_every: 2000
+  log_every: 50
+  precision: bf16
+finetune:
+  steps: 20000
+  batch_size: 128
+  lr: 1.0e-4
+  warmup_steps: 1000
+  eval_every: 1000
+  ckpt_every: 1000
+  log_every: 50
+  precision: bf16

@@ -121,9 +121,10 @@ def test_run_dir_guard(dataset, tmp_path):
 
 def test_label_writes_codes_for_every_pair(dataset, tmp_path):
     run = train_lam(dataset, tmp_path / "run", tiny_cfg(steps=3), progress=False)
-    cache = label_dataset(run, dataset, batch_size=16, progress=False)
-    assert cache.label_names() == ["z_depth", "z_rgb", "z_unified"]
-    z = np.asarray(cache.labels("z_unified"))
+    cache = label_dataset(run, dataset, batch_size=16, progress=False, label_set="lam")
+    assert cache.label_names() == ["lam/z_depth", "lam/z_rgb", "lam/z_unified"]
+    assert cache.label_set("lam")["codes"] == ["z_rgb", "z_depth", "z_unified"]
+    z = np.asarray(cache.labels("lam/z_unified"))
     for e in cache.episodes:
         seg = z[e["start"] : e["start"] + e["length"]]
         assert (seg[:-2] >= 0).all() and (seg[:-2] < 16).all()  # every t with t + H inside

@@ -114,8 +114,81 @@ def cmd_train_lam(args) -> int:
 def cmd_label(args) -> int:
     from unilact.train.stage1 import label_dataset
 
-    cache = label_dataset(args.lam, args.dataset, batch_size=args.batch_size, progress=not args.quiet)
+    cache = label_dataset(args.lam, args.dataset, batch_size=args.batch_size, progress=not args.quiet,
+                          label_set=args.name)
     print(cache.describe())
+    return 0
+
+
+def cmd_pretrain(args) -> int:
+    from unilact.train.stage2 import pretrain
+
+    cfg = _load(args, {"pretrain.steps": args.steps, "policy.task": args.task})
+    run = pretrain(args.lam, args.dataset, args.out, cfg, progress=not args.quiet)
+    print(f"{run}: stage-2 policy in model.safetensors (metrics in metrics.jsonl)")
+    return 0
+
+
+def cmd_finetune(args) -> int:
+    from unilact.train.stage3 import finetune
+
+    cfg = _load(args, {"finetune.steps": args.steps})
+    run = finetune(args.dataset, args.out, cfg, init=args.init, lam_run=args.lam, progress=not args.quiet)
+    print(f"{run}: fine-tuned policy in model.safetensors; load it with Policy.from_pretrained({str(run)!r})")
+    return 0
+
+
+def cmd_eval(args) -> int:
+    from pathlib import Path
+
+    from unilact.eval.rollout import evaluate, write_eval_markdown
+    from unilact.policy import Policy
+
+    cfg = _load(args, {"eval.tasks": args.tasks, "eval.episodes": args.episodes, "eval.num_envs": args.num_envs})
+    ev = cfg.eval
+    policy = Policy.from_pretrained(args.policy, decode=ev.decode)
+    seen, camera, resolution = _dataset_protocol(policy.meta.get("dataset"), cfg)
+    result = evaluate(policy, ev.tasks, args.out, episodes=ev.episodes, seen_tasks=seen, max_steps=ev.max_steps,
+                      execute=ev.execute, seed=ev.seed, num_envs=ev.num_envs, videos_per_task=ev.videos_per_task,
+                      camera=camera, resolution=resolution, instructions=ev.instructions,
+                      progress=not args.quiet)  # fmt: skip
+    print(write_eval_markdown(result))
+    print(f"{Path(args.out) / 'eval.json'}: pc_success {result['pc_success']:.1f}")
+    return 0
+
+
+def _dataset_protocol(dataset, cfg):
+    """Seen tasks, camera and resolution of the dataset a policy was trained on (else the config's)."""
+    from pathlib import Path
+
+    meta = Path(dataset or "") / "meta" / "unilact.json"
+    if dataset and meta.is_file():
+        info = json.loads(meta.read_text())
+        collect = info.get("collect", {})
+        return info.get("seen_tasks"), collect.get("camera", cfg.collect.camera), collect.get(
+            "resolution", cfg.collect.resolution
+        )
+    return cfg.collect.seen_tasks, cfg.collect.camera, cfg.collect.resolution
+
+
+def cmd_eval_calvin(args) -> int:
+    from unilact.eval.calvin import evaluate_calvin
+    from unilact.policy import Policy
+
+    policy = Policy.from_pretrained(args.policy)
+    res = evaluate_calvin(policy, args.dataset_dir, args.out, num_chains=args.num_chains, ep_len=args.ep_len,
+                          execute=args.execute, progress=not args.quiet)  # fmt: skip
+    rates = ", ".join(f"{i}: {res['chain_sr'][i]:.3f}" for i in range(1, 6))
+    print(f"{args.out}: Avg. Len {res['avg_seq_len']:.3f} over {res['num_chains']} chains; chain success {rates}")
+    return 0
+
+
+def cmd_pipeline(args) -> int:
+    from unilact.pipeline import build_pipeline
+
+    cfg = _load(args, {})
+    build_pipeline(args.out, cfg, progress=not args.quiet).run()
+    print(f"{args.out}: every stage done; report {args.out}/report.md")
     return 0
 
 
@@ -125,6 +198,8 @@ def cmd_info(args) -> int:
     from unilact.models.blocks import count_parameters
     from unilact.models.unilarn import UniLARN
 
+    if args.policy:
+        return _policy_info(args.policy)
     cfg = _load(args, {})
     print(f"preset {args.preset}:")
     with torch.device("meta"):  # sizes only: no memory, no weights needed
@@ -134,7 +209,49 @@ def cmd_info(args) -> int:
           f"{(total - trainable) / 1e6:.2f} M frozen")  # fmt: skip
     for name, part in (("IDM", lam.idm), ("FDM", lam.fdm)):
         print(f"    {name}s: {count_parameters(part) / 1e6:.2f} M trainable")
+    policy = policy_for_info(cfg)
+    trainable, total = count_parameters(policy), count_parameters(policy, trainable_only=False)
+    print(f"  stages 2-3 UniLACT GPT ({cfg.policy.depth} x {cfg.policy.width}, text {cfg.policy.text_encoder}, "
+          f"image encoder {cfg.policy.encoder}): {trainable / 1e6:.2f} M trainable, "
+          f"{(total - trainable) / 1e6:.2f} M frozen (the paper reports 89.8 M trainable)")  # fmt: skip
+    for name in ("gpt", "image", "text_proj", "visual_proj", "heads", "code_embed", "action_mlp"):
+        if hasattr(policy, name):
+            print(f"    {name}: {count_parameters(getattr(policy, name)) / 1e6:.2f} M trainable")
     return 0
+
+
+def _policy_info(run: str) -> int:
+    from unilact.models.blocks import count_parameters
+    from unilact.train.stage2 import load_policy
+
+    model, meta = load_policy(run)
+    trainable, total = count_parameters(model), count_parameters(model, trainable_only=False)
+    latent = model.latent
+    print(f"{run}: {meta['stage']} run at step {meta.get('step')}, {trainable / 1e6:.2f} M trainable + "
+          f"{(total - trainable) / 1e6:.2f} M frozen parameters")  # fmt: skip
+    print(f"  GPT {model.cfg.depth} x {model.cfg.width}; actions: chunk {model.chunk} x {model.action_dim} dims "
+          f"(gripper dim {model.gripper_dim}); latents: "
+          f"{f'{latent.mode} LAM, N = {latent.queries}, targets {model.targets}' if latent else 'none'}")  # fmt: skip
+    print(f"  data: {meta['dataset']} at {meta['resolution']} px, {len(meta['train_episodes'])} training / "
+          f"{len(meta['val_episodes'])} held-out episodes; LAM {meta.get('lam')}; init {meta.get('init')}")  # fmt: skip
+    return 0
+
+
+def policy_for_info(cfg):
+    """The policy of a preset at full size with unloaded frozen parts (meta device: no memory)."""
+    import torch
+
+    from unilact.models.policy import LATENT_INPUTS, LatentSpec, UniLACT
+    from unilact.models.text import TextEncoder
+
+    lam = cfg.lam
+    spec = LatentSpec(lam.mode, lam.queries, {"rgb": lam.codebook_size, "depth": lam.codebook_size,
+                                              "unified": lam.unified_codebook_size})  # fmt: skip
+    spec.sizes = {c: n for c, n in spec.sizes.items() if c in set(LATENT_INPUTS[lam.mode].values()) | {"rgb", "depth"}}
+    text = TextEncoder.from_config(cfg.policy, unloaded_ok=True)
+    with torch.device("meta"):
+        return UniLACT(cfg.policy, spec, 7, cfg.data.action_chunk, spec.resolve(cfg.policy.targets, "policy.targets"),
+                       text=text, unloaded_ok=True)  # fmt: skip
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -192,10 +309,58 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--lam", required=True, help="run directory of `unilact train-lam`")
     p.add_argument("--dataset", required=True)
     p.add_argument("--batch-size", type=int, default=64)
+    p.add_argument("--name", help="label-set name in the cache (default: the LAM run's name + a path hash)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_label)
 
-    p = sub.add_parser("info", help="model sizes (trainable / frozen parameters) of a preset")
+    p = sub.add_parser("pretrain", help="stage 2: latent pretraining of the GPT policy on LAM labels (resumable)")
+    p.add_argument("--lam", required=True, help="run directory of `unilact train-lam` (labels are made if missing)")
+    p.add_argument("--dataset", required=True, help="the dataset to pretrain on (every episode, video and demo)")
+    p.add_argument("--out", required=True, help="run directory (resumed when it holds a checkpoint)")
+    p.add_argument("--task", help="single (one target modality per batch) | multi (three heads, summed losses)")
+    p.add_argument("--steps", type=int, help="optimiser steps")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    _add_config_args(p)
+    p.set_defaults(func=cmd_pretrain)
+
+    p = sub.add_parser("finetune", help="stage 3: action fine-tuning on the demo episodes (resumable)")
+    p.add_argument("--dataset", required=True, help="dataset whose `demo` episodes carry actions")
+    p.add_argument("--out", required=True, help="run directory (resumed when it holds a checkpoint)")
+    p.add_argument("--init", help="a `unilact pretrain` run to start from (default: from scratch)")
+    p.add_argument("--lam", help="from scratch with the latent loss on this LAM's labels (no --init)")
+    p.add_argument("--steps", type=int, help="optimiser steps")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    _add_config_args(p)
+    p.set_defaults(func=cmd_finetune)
+
+    p = sub.add_parser("eval", help="closed-loop Meta-World rollouts of a trained policy (success per task, videos)")
+    p.add_argument("--policy", required=True, help="a `unilact finetune` run directory")
+    p.add_argument("--out", required=True, help="output folder: eval.json, success.png, videos/")
+    p.add_argument("--tasks", help="mt10 or a,b,c (default: eval.tasks)")
+    p.add_argument("--episodes", type=int, help="episodes per task")
+    p.add_argument("--num-envs", type=int, help="envs stepped in lockstep with one batched policy call")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    _add_config_args(p)
+    p.set_defaults(func=cmd_eval)
+
+    p = sub.add_parser("eval-calvin", help="the official CALVIN long-horizon protocol (needs calvin_env installed)")
+    p.add_argument("--policy", required=True, help="a `unilact finetune` run trained on CALVIN (7-dim actions)")
+    p.add_argument("--dataset-dir", required=True, help="CALVIN dataset root (e.g. task_ABC_D) or its validation split")
+    p.add_argument("--out", default="calvin_eval", help="results.json / results.md / chains.jsonl (resumable)")
+    p.add_argument("--num-chains", type=int, default=1000, help="five-task chains (official: 1000)")
+    p.add_argument("--ep-len", type=int, default=360, help="env steps per subtask (official: 360)")
+    p.add_argument("--execute", type=int, help="actions executed per policy call (default: the whole chunk)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_eval_calvin)
+
+    p = sub.add_parser("pipeline", help="every stage on Meta-World: collect ... eval -> report.md (resumable)")
+    p.add_argument("--out", required=True, help="pipeline directory (an interrupted run resumes)")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    _add_config_args(p)
+    p.set_defaults(func=cmd_pipeline)
+
+    p = sub.add_parser("info", help="model sizes (trainable / frozen parameters) of a preset, or of a trained policy")
+    p.add_argument("--policy", help="a `pretrain` / `finetune` run directory: its sizes and the data it used")
     _add_config_args(p)
     p.set_defaults(func=cmd_info)
     return parser

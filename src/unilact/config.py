@@ -197,7 +197,10 @@ class LAMConfig:
         vq_decay: EMA decay of the codebooks; vq_kmeans_init: k-means init on the first batch;
         vq_dead_code_ratio: codes whose EMA usage falls below this fraction of the mean are
             restarted from current encoder outputs, all run long (synchronised across ranks);
-        vq_cosine: cosine-similarity lookup; commitment: commitment-loss weight.
+        vq_cosine: cosine-similarity lookup; vq_lookup_dim: look codes up in a projected space of
+            this many dims (0 = code_dim; the low-dim lookup of ViT-VQGAN); vq_diversity: weight of
+            vector-quantize-pytorch's codebook-diversity (batch entropy) loss; commitment:
+            commitment-loss weight.
     """
 
     mode: str = "unilarn"
@@ -224,6 +227,8 @@ class LAMConfig:
     vq_kmeans_init: bool = True
     vq_dead_code_ratio: float = 0.2
     vq_cosine: bool = False
+    vq_lookup_dim: int = 0
+    vq_diversity: float = 0.003
     commitment: float = 0.25
 
     def __post_init__(self):
@@ -288,6 +293,126 @@ class TrainConfig:
             raise ConfigError(f"train.holdout={self.holdout} must be in [0, 1)")
 
 
+TARGETS = ("u", "r", "d")  # latent target modalities of stages 2-3: unified, RGB, depth
+
+
+@dataclass
+class PolicyConfig:
+    """Stages 2-3, the UniLACT GPT policy (`unilact pretrain`, `unilact finetune`); DESIGN.md §1.
+
+    Inputs:
+        text_encoder: `minilm` (the packaged all-MiniLM-L6-v2, or a BERT-like checkpoint in
+            text_dir; the cpu preset) or `t5` (a T5 encoder from text_dir; the paper's T5-base).
+        text_dir: local transformers checkpoint directory of the frozen text encoder.
+        text_tokens: instruction tokens kept (longer instructions are truncated).
+        encoder, mae_dir, image_size, patch, enc_width, enc_depth, enc_heads: the image encoder of
+            o_t (RGB only), as in `lam` (`vit`: trained with the policy; `mae`: frozen, local dir).
+        visual_pool: average-pool the encoder's patch grid to this side (0 = keep every patch).
+    GPT:
+        width, depth, heads, dropout: the causal transformer (paper: GPT-2 12 x 768 x 12).
+    Latent pretraining (stage 2):
+        task: `single` (each batch asks for one target modality, chosen round-robin by step) or
+            `multi` (three heads predict every target at every slot, losses summed).
+        targets: target modalities of stage 2 among u (unified), r (RGB), d (depth); the LAM's mode
+            decides which exist (`rgb` LAM: r only; `unified`: u only; `rgb+depth`: r and d, each
+            fed by its own codes).
+    Action fine-tuning (stage 3):
+        finetune_targets: latent targets kept during fine-tuning (paper: u; [] = actions only).
+        latent_mask_prob: probability that a sample's action queries cannot see the latent tokens,
+            so the policy can also act without decoding latents (Moto: 0.5).
+        mlp_hidden: hidden width of the 2-layer action MLP; gripper_dim: index of the binary
+            gripper action (-1 = last; None = no gripper); arm_weight, gripper_weight, latent_weight:
+            loss weights.
+    """
+
+    text_encoder: str = "minilm"
+    text_dir: str | None = None
+    text_tokens: int = 16
+    encoder: str = "vit"
+    mae_dir: str | None = None
+    image_size: int = 64
+    patch: int = 8
+    enc_width: int = 128
+    enc_depth: int = 2
+    enc_heads: int = 4
+    visual_pool: int = 0
+    width: int = 256
+    depth: int = 4
+    heads: int = 4
+    dropout: float = 0.1
+    task: str = "single"
+    targets: list[str] = field(default_factory=lambda: ["u", "r", "d"])
+    finetune_targets: list[str] = field(default_factory=lambda: ["u"])
+    latent_mask_prob: float = 0.5
+    mlp_hidden: int = 256
+    gripper_dim: int | None = -1
+    arm_weight: float = 1.0
+    gripper_weight: float = 0.1
+    latent_weight: float = 1.0
+
+    def __post_init__(self):
+        if self.text_encoder not in ("minilm", "t5"):
+            raise ConfigError(f"policy.text_encoder={self.text_encoder!r} must be 'minilm' or 't5'")
+        if self.encoder not in ("vit", "mae"):
+            raise ConfigError(f"policy.encoder={self.encoder!r} must be 'vit' or 'mae'")
+        if self.image_size % self.patch:
+            raise ConfigError(f"policy.image_size={self.image_size} is not a multiple of policy.patch={self.patch}")
+        for w, h, name in ((self.width, self.heads, "width"), (self.enc_width, self.enc_heads, "enc_width")):
+            if w % h:
+                raise ConfigError(f"policy.{name}={w} is not divisible by its heads={h}")
+        if self.task not in ("single", "multi"):
+            raise ConfigError(f"policy.task={self.task!r} must be 'single' or 'multi'")
+        for key in ("targets", "finetune_targets"):
+            bad = [t for t in getattr(self, key) if t not in TARGETS]
+            if bad:
+                raise ConfigError(f"policy.{key}={getattr(self, key)}: {bad} not among u, r, d")
+        if not self.targets:
+            raise ConfigError("policy.targets is empty; stage 2 needs at least one target modality")
+        if not 0.0 <= self.latent_mask_prob <= 1.0 or not 0.0 <= self.dropout < 1.0:
+            raise ConfigError(
+                f"policy.latent_mask_prob={self.latent_mask_prob} must be in [0, 1] and dropout={self.dropout} in [0, 1)"
+            )
+
+
+@dataclass
+class EvalConfig:
+    """Closed-loop Meta-World evaluation (`unilact eval`) and what the pipeline runs.
+
+    tasks: tasks to roll out (`mt10`, names, or both); episodes: per task, on layout seeds
+    disjoint from every collection seed; max_steps: step limit of an episode (the collector's
+    limit, so every task is solvable in it); execute: actions of each chunk executed before
+    re-planning (None = the whole chunk); num_envs: envs of one task stepped in lockstep with one
+    batched policy call; videos_per_task: rollout videos kept; instructions: `train` (the
+    paraphrase used in the data) or `held_out` (paraphrases never seen in training); decode:
+    decode latents before acting (False: skip them); seed: base seed of the evaluation layouts.
+    baselines (pipeline only): extra policies trained and evaluated beside UniLACT on the same data
+    and seeds: `rgb` (a Moto-style RGB-only LAM, pretrained and fine-tuned the same way) and
+    `none` (fine-tuned from scratch without latents).
+    """
+
+    tasks: list[str] = field(default_factory=lambda: ["mt10"])
+    episodes: int = 10
+    max_steps: int = 250
+    execute: int | None = None
+    num_envs: int = 1
+    videos_per_task: int = 2
+    instructions: str = "train"
+    decode: bool = True
+    seed: int = 0
+    baselines: list[str] = field(default_factory=lambda: ["rgb", "none"])
+
+    def __post_init__(self):
+        if self.episodes < 1 or self.max_steps < 1 or self.num_envs < 1:
+            raise ConfigError(
+                f"eval.episodes={self.episodes}, max_steps={self.max_steps}, num_envs={self.num_envs} must be >= 1"
+            )
+        if self.instructions not in ("train", "held_out"):
+            raise ConfigError(f"eval.instructions={self.instructions!r} must be 'train' or 'held_out'")
+        bad = [b for b in self.baselines if b not in ("rgb", "none")]
+        if bad:
+            raise ConfigError(f"eval.baselines={self.baselines}: {bad} not among rgb, none")
+
+
 @dataclass
 class Config:
     """Everything one run needs; each section configures one stage."""
@@ -296,6 +421,10 @@ class Config:
     data: DataConfig = field(default_factory=DataConfig)
     lam: LAMConfig = field(default_factory=LAMConfig)
     lam_train: TrainConfig = field(default_factory=TrainConfig)
+    policy: PolicyConfig = field(default_factory=PolicyConfig)
+    pretrain: TrainConfig = field(default_factory=TrainConfig)
+    finetune: TrainConfig = field(default_factory=TrainConfig)
+    eval: EvalConfig = field(default_factory=EvalConfig)
 
 
 # ---------------------------------------------------------------- loading

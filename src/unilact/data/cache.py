@@ -8,7 +8,8 @@ Layout of a cache directory (all `.npy`, opened with `mmap_mode="r"`):
     depth.npy          (N, S, S) uint16: 0 = invalid, 1..65535 = normalised depth in [0, 1]
     actions.npy        (N, A) float32 (zeros where an episode has none; see episodes.json)
     states.npy         (N, D) float32, when the source has states
-    labels/<name>.npy  (N, tokens) int16 per-frame latent labels (z_rgb, z_depth, z_unified)
+    labels/<set>/z_*.npy (N, tokens) int16 per-frame latent labels of one LAM (z_rgb, z_depth, z_unified)
+                       + set.json, written last: which LAM, its fingerprint, the codes
                        written by `unilact label`; -1 where no label exists (t + H past the end)
 
 A cache is reused when its manifest matches the source fingerprint and the settings, and rebuilt
@@ -252,7 +253,14 @@ class FrameCache:
         return np.load(path, mmap_mode="r") if path.is_file() else None
 
     def label_names(self) -> list[str]:
-        return sorted(p.stem for p in (self.path / "labels").glob("*.npy"))
+        """Stored label arrays, e.g. `lam-unilarn/z_unified` (a label set per LAM, see `label_set`)."""
+        root = self.path / "labels"
+        return sorted(p.relative_to(root).with_suffix("").as_posix() for p in root.rglob("*.npy"))
+
+    def label_set(self, name: str) -> dict | None:
+        """The info of a complete label set (written last by `unilact label`), else None."""
+        path = self.path / "labels" / name / "set.json"
+        return json.loads(path.read_text()) if path.is_file() else None
 
     def describe(self) -> str:
         m = self.manifest

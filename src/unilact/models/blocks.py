@@ -7,6 +7,24 @@ import torch.nn.functional as F
 from torch import nn
 
 
+class KVCache:
+    """Keys and values of the tokens seen so far, per layer: (B, heads, T, head_dim) each."""
+
+    def __init__(self):
+        self.layers: dict[int, tuple[torch.Tensor, torch.Tensor]] = {}
+
+    def extend(self, layer: int, k: torch.Tensor, v: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        if layer in self.layers:
+            k0, v0 = self.layers[layer]
+            k, v = torch.cat([k0, k], dim=2), torch.cat([v0, v], dim=2)
+        self.layers[layer] = (k, v)
+        return k, v
+
+    @property
+    def length(self) -> int:
+        return next(iter(self.layers.values()))[0].shape[2] if self.layers else 0
+
+
 class Attention(nn.Module):
     def __init__(self, width: int, heads: int, dropout: float = 0.0):
         super().__init__()
@@ -15,9 +33,14 @@ class Attention(nn.Module):
         self.qkv = nn.Linear(width, 3 * width)
         self.proj = nn.Linear(width, width)
 
-    def forward(self, x: torch.Tensor, mask: torch.Tensor | None = None, causal: bool = False) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, mask: torch.Tensor | None = None, causal: bool = False,
+                cache: KVCache | None = None, layer: int = 0) -> torch.Tensor:  # fmt: skip
+        """mask: bool, True = may attend, broadcastable to (B, heads, T, T_keys); with `cache`, the
+        keys are the cached tokens followed by x's."""
         b, t, c = x.shape  # (B, T, C)
         q, k, v = self.qkv(x).view(b, t, 3, self.heads, c // self.heads).permute(2, 0, 3, 1, 4)  # 3 x (B, h, T, d)
+        if cache is not None:
+            k, v = cache.extend(layer, k, v)
         y = F.scaled_dot_product_attention(
             q, k, v, attn_mask=mask, dropout_p=self.dropout if self.training else 0.0, is_causal=causal and mask is None
         )
@@ -44,8 +67,9 @@ class Block(nn.Module):
         self.attn = Attention(width, heads, dropout)
         self.mlp = MLP(width, dropout=dropout)
 
-    def forward(self, x: torch.Tensor, mask: torch.Tensor | None = None, causal: bool = False) -> torch.Tensor:
-        x = x + self.attn(self.ln1(x), mask, causal)
+    def forward(self, x: torch.Tensor, mask: torch.Tensor | None = None, causal: bool = False,
+                cache: KVCache | None = None, layer: int = 0) -> torch.Tensor:  # fmt: skip
+        x = x + self.attn(self.ln1(x), mask, causal, cache, layer)
         return x + self.mlp(self.ln2(x))
 
 
@@ -57,9 +81,10 @@ class Transformer(nn.Module):
         self.blocks = nn.ModuleList(Block(width, heads, dropout) for _ in range(depth))
         self.ln = nn.LayerNorm(width)
 
-    def forward(self, x: torch.Tensor, mask: torch.Tensor | None = None, causal: bool = False) -> torch.Tensor:
-        for block in self.blocks:
-            x = block(x, mask, causal)
+    def forward(self, x: torch.Tensor, mask: torch.Tensor | None = None, causal: bool = False,
+                cache: KVCache | None = None) -> torch.Tensor:  # fmt: skip
+        for i, block in enumerate(self.blocks):
+            x = block(x, mask, causal, cache, i)
         return self.ln(x)
 
 

@@ -42,6 +42,7 @@ class PatchViT(nn.Module):
         super().__init__()
         self.image_size, self.out_dim = image_size, width
         self.embed = PatchEmbed(image_size, patch, in_chans, width)
+        self.num_tokens, self.has_cls = self.embed.grid**2, False
         self.transformer = Transformer(width, depth, heads)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -62,6 +63,7 @@ class MAEEncoder(nn.Module):
         cfg = model.config
         self.image_size, self.out_dim, self.in_chans = cfg.image_size, cfg.hidden_size, in_chans
         self.num_patches = (cfg.image_size // cfg.patch_size) ** 2
+        self.num_tokens, self.has_cls = 1 + self.num_patches, True
         self.register_buffer("mean", torch.tensor(_IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("std", torch.tensor(_IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
 

@@ -88,6 +88,8 @@ def _vq(cfg, codebook_size: int, distributed: bool) -> VectorQuantize:
     return VectorQuantize(
         dim=cfg.code_dim,
         codebook_size=codebook_size,
+        codebook_dim=cfg.vq_lookup_dim or None,
+        codebook_diversity_loss_weight=cfg.vq_diversity,
         decay=cfg.vq_decay,
         ema_update=cfg.vq_ema,
         learnable_codebook=not cfg.vq_ema,

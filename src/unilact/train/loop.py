@@ -26,7 +26,7 @@ from tqdm import tqdm
 
 from unilact.config import TrainConfig
 from unilact.data.lerobot import atomic_path
-from unilact.errors import UnilactError
+from unilact.errors import ConfigError, UnilactError
 
 log = logging.getLogger(__name__)
 
@@ -147,6 +147,29 @@ def load_training_state(path: Path, model: nn.Module, optimizer) -> int:
     return int(state["step"])
 
 
+# ---------------------------------------------------------------- run directories
+
+
+def prepare_run_dir(out: Path, cfg, sections: tuple[str, ...]) -> None:
+    """Create run directory `out` with its resolved config.yaml, or accept it for resuming when
+    it holds a run with the same `sections`; anything else is an error that overwrites nothing."""
+    import yaml
+
+    resolved = asdict(cfg)
+    config = out / "config.yaml"
+    if out.exists() and any(out.iterdir()):
+        if not config.is_file():
+            raise ConfigError(f"{out}: exists and is not a unilact run directory; choose another --out")
+        old = yaml.safe_load(config.read_text())
+        for section in sections:
+            if old.get(section) != resolved.get(section):
+                raise ConfigError(f"{out}: holds a run with different {section} settings; choose another --out")
+        return
+    out.mkdir(parents=True, exist_ok=True)
+    with atomic_path(config) as tmp:
+        tmp.write_text(yaml.safe_dump(resolved, sort_keys=False))
+
+
 # ---------------------------------------------------------------- the loop
 
 
@@ -190,16 +213,19 @@ def train(
     dataset,
     cfg: TrainConfig,
     run_dir: Path,
-    step_loss: Callable[[nn.Module, dict], tuple[torch.Tensor, dict]],
+    step_loss: Callable[[nn.Module, dict, int], tuple[torch.Tensor, dict]],
     evaluate: Callable[[nn.Module, int], dict] | None = None,
     on_save: Callable[[nn.Module, int], None] | None = None,
     progress: bool = True,
     stop_after: int | None = None,
+    find_unused: bool = False,
 ) -> nn.Module:
     """Train `model` for cfg.steps optimiser steps, resuming from run_dir/checkpoints/last.pt.
 
-    `stop_after` ends the call early at that step (after saving), as an interruption would; the
-    tests use it to check that resuming reproduces an uninterrupted run."""
+    `step_loss(model, batch, step)` returns (loss, logs). `stop_after` ends the call early at that
+    step (after saving), as an interruption would; the tests use it to check that resuming
+    reproduces an uninterrupted run. `find_unused`: some parameters sit out some steps (the
+    policy's per-target heads), which DDP must be told."""
     rank, world, device = setup_distributed()
     if cfg.batch_size % (world * cfg.grad_accum):
         raise UnilactError(
@@ -212,7 +238,7 @@ def train(
     step = load_training_state(ckpt, model, optimizer) if ckpt.is_file() else 0
     if step:
         log.info("resuming %s at step %d", run_dir, step)
-    ddp = torch.nn.parallel.DistributedDataParallel(model) if world > 1 else model
+    ddp = torch.nn.parallel.DistributedDataParallel(model, find_unused_parameters=find_unused) if world > 1 else model
     train_model = torch.compile(ddp) if cfg.compile else ddp
     metrics = MetricsLog(run_dir, step)
     autocast = torch.autocast(device.type, dtype=torch.bfloat16, enabled=cfg.precision == "bf16")
@@ -230,7 +256,7 @@ def train(
             idx = batch_indices(len(dataset), step, micro, cfg, rank, world)
             batch = to_device(collate([dataset[int(i)] for i in idx]), device)
             with autocast:
-                loss, logs = step_loss(train_model, batch)
+                loss, logs = step_loss(train_model, batch, step)
             if not torch.isfinite(loss):
                 raise NonFiniteLoss(
                     f"{run_dir}: loss is {loss.item()} at step {step}, micro-batch {micro} (samples {idx[:8].tolist()}...)"

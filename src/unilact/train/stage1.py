@@ -4,13 +4,13 @@ the frozen model (`unilact label`)."""
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import logging
 from pathlib import Path
 
 import numpy as np
 import torch
-import yaml
 from safetensors.torch import load_file, save_file
 
 from unilact.config import Config, LAMConfig
@@ -19,7 +19,7 @@ from unilact.data.lerobot import atomic_path, write_json_atomic
 from unilact.data.windows import PairWindows, split_episodes
 from unilact.errors import ConfigError, UnilactError
 from unilact.models.unilarn import UniLARN
-from unilact.train.loop import collate, is_main, setup_distributed, train
+from unilact.train.loop import collate, is_main, prepare_run_dir, setup_distributed, train
 
 log = logging.getLogger(__name__)
 EVAL_PAIRS = 512
@@ -38,7 +38,7 @@ def pair_inputs(batch: dict, modalities) -> tuple[dict, dict]:
     return o_t, o_h
 
 
-def lam_step_loss(model, batch: dict) -> tuple[torch.Tensor, dict]:
+def lam_step_loss(model, batch: dict, step: int) -> tuple[torch.Tensor, dict]:
     core = model.module if hasattr(model, "module") else model
     o_t, o_h = pair_inputs(batch, core.modalities)
     out = model(o_t, o_h)
@@ -90,7 +90,7 @@ def train_lam(
     out = Path(out)
     _, world, _ = setup_distributed()
     if is_main():  # one rank checks the run directory and builds the cache; the others then open it
-        _check_run_dir(out, cfg)
+        prepare_run_dir(out, cfg, ("lam", "lam_train", "data"))
         cache = build_cache(dataset, None, cfg.data, progress=progress)
     if world > 1:
         torch.distributed.barrier()
@@ -124,46 +124,66 @@ def train_lam(
     return out
 
 
-def _check_run_dir(out: Path, cfg: Config) -> None:
-    resolved = yaml.safe_dump(dataclasses.asdict(cfg), sort_keys=False)
-    config = out / "config.yaml"
-    if out.exists() and any(out.iterdir()):
-        if not config.is_file():
-            raise ConfigError(f"{out}: exists and is not a unilact run directory; choose another --out")
-        old = yaml.safe_load(config.read_text())
-        for section in ("lam", "lam_train", "data"):
-            if old.get(section) != dataclasses.asdict(cfg).get(section):
-                raise ConfigError(f"{out}: holds a run with different {section} settings; choose another --out")
-        return
-    out.mkdir(parents=True, exist_ok=True)
-    with atomic_path(config) as tmp:
-        tmp.write_text(resolved)
-
-
 # ---------------------------------------------------------------- labelling
 
 
+def lam_fingerprint(lam_run: str | Path) -> dict:
+    """Which trained LAM this is: its resolved path and the size / mtime of its weights."""
+    run = Path(lam_run).resolve()
+    st = (run / "model.safetensors").stat()
+    return {"lam": str(run), "weights_size": st.st_size, "weights_mtime_ns": st.st_mtime_ns}
+
+
+def default_label_set(lam_run: str | Path) -> str:
+    """Label-set name for a LAM run: its directory name plus a short hash of its full path, so two
+    LAMs never overwrite each other's labels in one cache (`lam-rgb-3f2a1c`)."""
+    run = Path(lam_run).resolve()
+    return f"{run.name}-{hashlib.sha1(str(run).encode()).hexdigest()[:6]}"
+
+
+def ensure_labels(lam_run: str | Path, dataset: str | Path, progress: bool = True) -> tuple[FrameCache, str]:
+    """The dataset's cache with up-to-date labels of `lam_run` (labelled now if missing or stale)."""
+    name = default_label_set(lam_run)
+    cache = FrameCache(default_cache_dir(dataset)) if default_cache_dir(dataset).is_dir() else None
+    if cache is not None:
+        info = cache.label_set(name)
+        if info and info.get("fingerprint") == cache.manifest["source_fingerprint"] and info.get(
+            "lam_fingerprint"
+        ) == lam_fingerprint(lam_run):
+            return cache, name
+    return label_dataset(lam_run, dataset, progress=progress), name
+
+
 @torch.no_grad()
-def label_dataset(lam_run: str | Path, dataset: str | Path, batch_size: int = 64, progress: bool = True) -> FrameCache:
-    """Run the frozen LAM once over every (t, t+H) of `dataset`; store z_<code> labels in its cache."""
+def label_dataset(lam_run: str | Path, dataset: str | Path, batch_size: int = 64, progress: bool = True,
+                  label_set: str | None = None) -> FrameCache:  # fmt: skip
+    """Run the frozen LAM once over every (t, t+H) of `dataset`; store its z_<code> labels in the
+    cache as label set `label_set` (default: `default_label_set(lam_run)`)."""
     from tqdm import tqdm
 
     from unilact.config import DataConfig
 
     model, meta = load_lam(lam_run)
+    name = label_set or default_label_set(lam_run)
     cache = build_cache(dataset, None, DataConfig(**meta["data"]), progress=progress)
     h = meta["frame_offset"] if cache.fps == meta["fps"] else DataConfig(**meta["data"]).offset_frames(cache.fps)
     pairs = PairWindows(cache, h, invalid_fill=meta["data"]["depth_invalid_fill"])
-    labels = {name: np.full((len(cache), model.cfg.queries), -1, np.int16) for name in model.code_names}
+    labels = {code: np.full((len(cache), model.cfg.queries), -1, np.int16) for code in model.code_names}
     for start in tqdm(range(0, len(pairs), batch_size), desc="label", unit="batch", disable=not progress):
         idx = range(start, min(start + batch_size, len(pairs)))
         batch = collate([pairs[i] for i in idx])
         codes = model.encode(*pair_inputs(batch, model.modalities))
         frames = pairs.index[start : start + len(idx)]
-        for name, c in codes.items():
-            labels[name][frames] = c.numpy()
-    info = {"lam": str(lam_run), "mode": model.cfg.mode, "frame_offset": h, "queries": model.cfg.queries,
-            "codebook_size": model.cfg.codebook_size, "unified_codebook_size": model.cfg.unified_codebook_size}  # fmt: skip
-    for name, arr in labels.items():
-        cache.write_labels(f"z_{name}", arr, info)
+        for code, c in codes.items():
+            labels[code][frames] = c.numpy()
+    info = {"lam": str(Path(lam_run).resolve()), "mode": model.cfg.mode, "frame_offset": h,
+            "queries": model.cfg.queries, "codebook_size": model.cfg.codebook_size,
+            "unified_codebook_size": model.cfg.unified_codebook_size}  # fmt: skip
+    set_json = cache.path / "labels" / name / "set.json"
+    set_json.unlink(missing_ok=True)  # incomplete until every array is written
+    for code, arr in labels.items():
+        cache.write_labels(f"{name}/z_{code}", arr, info)
+    write_json_atomic(set_json, {**info, "codes": [f"z_{c}" for c in model.code_names],
+                                 "lam_fingerprint": lam_fingerprint(lam_run),
+                                 "fingerprint": cache.manifest["source_fingerprint"]})  # fmt: skip
     return FrameCache(cache.path)

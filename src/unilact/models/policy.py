@@ -1,0 +1,272 @@
+"""The UniLACT GPT policy of stages 2-3 (DESIGN.md §1).
+
+One sample is the token sequence
+
+    [ text (Lt) | o_t patches (V) | BOS_m  E(z_1) ... E(z_N) | action queries (k) ]
+      prefix                        latent segment (N + 1)     stage 3 only
+
+through a causal transformer. The output at BOS_m predicts z^m_1 and the output at E(z_i) predicts
+z^m_{i+1}, for the target modality m the BOS asks for; the latent inputs are the LAM's unified
+codes (or, for RGB-/depth-only LAMs, their own codes). Action queries read the sequence and give a
+chunk of k actions through a 2-layer MLP and two heads (arm deltas, gripper logit). A sample's
+action queries can be blocked from the latent segment, which is how the policy also acts without
+decoding latents; since no position embedding is global, leaving the latent segment out at
+inference is exactly the blocked case.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from unilact.errors import ConfigError
+from unilact.models.blocks import KVCache, Transformer, init_weights
+from unilact.models.encoders import build_encoder
+from unilact.models.text import TextEncoder
+
+TARGET_CODE = {"u": "unified", "r": "rgb", "d": "depth"}
+MULTI = "multi"  # the BOS of multi-task samples: every head scores every slot
+
+# For each LAM mode: target modality -> the codes fed as the latent segment's inputs.
+LATENT_INPUTS = {
+    "unilarn": {"u": "unified", "r": "unified", "d": "unified"},
+    "unified": {"u": "unified"},
+    "rgb": {"r": "rgb"},
+    "depth": {"d": "depth"},
+    "rgb+depth": {"r": "rgb", "d": "depth"},
+}
+
+
+@dataclass
+class LatentSpec:
+    """What the stage-1 labels provide: LAM mode, N tokens, codebook size per code name."""
+
+    mode: str
+    queries: int
+    sizes: dict[str, int]
+
+    @classmethod
+    def from_label_set(cls, info: dict) -> LatentSpec:
+        shared, unified = info["codebook_size"], info["unified_codebook_size"]
+        codes = [c.removeprefix("z_") for c in info["codes"]]
+        return cls(info["mode"], info["queries"], {c: unified if c == "unified" else shared for c in codes})
+
+    @property
+    def available(self) -> list[str]:
+        """Target modalities this LAM's labels can supervise, in u, r, d order."""
+        return list(LATENT_INPUTS[self.mode])
+
+    @property
+    def primary(self) -> str:
+        """The target decoded at inference (and `u` of the paper's losses): unified if it exists."""
+        return self.available[0]
+
+    def resolve(self, wanted: list[str], what: str) -> list[str]:
+        """The requested targets this LAM supports; `u` stands for the primary latent when the LAM
+        has no unified codes (an `rgb` LAM's `u` is its RGB codes)."""
+        out = []
+        for t in wanted:
+            t = t if t in self.available or t != "u" else self.primary
+            if t in self.available and t not in out:
+                out.append(t)
+        if wanted and not out:
+            raise ConfigError(f"{what}={wanted}: a {self.mode!r} LAM only provides {self.available}")
+        return out
+
+
+def _visual_pool(tokens: torch.Tensor, side: int, has_cls: bool) -> torch.Tensor:
+    """(B, [1 +] g*g, F) -> (B, side*side, F) by average pooling the patch grid (CLS dropped)."""
+    if has_cls:
+        tokens = tokens[:, 1:]
+    b, n, f = tokens.shape
+    g = int(round(n**0.5))
+    grid = tokens.transpose(1, 2).reshape(b, f, g, g)
+    return F.adaptive_avg_pool2d(grid, side).flatten(2).transpose(1, 2)
+
+
+class UniLACT(nn.Module):
+    """The GPT policy. `latent` is None for a policy without a latent segment (actions only)."""
+
+    def __init__(self, cfg, latent: LatentSpec | None, action_dim: int, chunk: int, targets: list[str],
+                 text: TextEncoder | None = None, unloaded_ok: bool = False):  # fmt: skip
+        super().__init__()
+        self.cfg, self.latent, self.action_dim, self.chunk = cfg, latent, action_dim, chunk
+        self.targets = list(targets)  # every target modality with a BOS and a head
+        w = cfg.width
+        self.text = text or TextEncoder.from_config(cfg, unloaded_ok)
+        self.text_proj = nn.Linear(self.text.out_dim, w)
+        self.text_pos = nn.Parameter(torch.zeros(1, cfg.text_tokens, w))
+        self.image = build_encoder(cfg, 3, unloaded_ok)
+        self.n_visual = cfg.visual_pool**2 if cfg.visual_pool else self.image.num_tokens
+        self.visual_proj = nn.Linear(self.image.out_dim, w)
+        self.visual_pos = nn.Parameter(torch.zeros(1, self.n_visual, w))
+        if latent is not None:
+            inputs = sorted({LATENT_INPUTS[latent.mode][t] for t in latent.available})
+            self.code_embed = nn.ModuleDict({c: nn.Embedding(latent.sizes[c], w) for c in inputs})
+            self.bos = nn.ParameterDict({t: nn.Parameter(torch.zeros(1, 1, w)) for t in [*self.targets, MULTI]})
+            self.latent_pos = nn.Parameter(torch.zeros(1, latent.queries + 1, w))  # BOS, z_1 .. z_N
+            self.heads = nn.ModuleDict({t: nn.Linear(w, latent.sizes[TARGET_CODE[t]]) for t in self.targets})
+        self.action_queries = nn.Parameter(torch.zeros(1, chunk, w))
+        self.gpt = Transformer(w, cfg.depth, cfg.heads, cfg.dropout)
+        h = cfg.mlp_hidden
+        self.action_mlp = nn.Sequential(nn.Linear(w, h), nn.GELU(), nn.Linear(h, h), nn.GELU())
+        self.gripper_dim = None if cfg.gripper_dim is None else cfg.gripper_dim % action_dim
+        self.arm_head = nn.Linear(h, action_dim - (self.gripper_dim is not None))
+        self.gripper_head = nn.Linear(h, 1) if self.gripper_dim is not None else None
+        # arm-action normalisation (fit on the fine-tuning demos, saved with the model)
+        self.register_buffer("arm_mean", torch.zeros(self.arm_head.out_features))
+        self.register_buffer("arm_std", torch.ones(self.arm_head.out_features))
+        for child in self.children():
+            if not getattr(child, "frozen", False):
+                child.apply(init_weights)
+        for p in (self.text_pos, self.visual_pos, self.action_queries, *self._latent_params()):
+            nn.init.normal_(p, std=0.02)
+        # The action MLP and heads keep PyTorch's fan-in init: with GPT-2's N(0, 0.02) two stacked
+        # small layers start ~1e-3 in scale and take hundreds of steps to reach unit-scale actions.
+        for layer in (*self.action_mlp, self.arm_head, self.gripper_head):
+            if isinstance(layer, nn.Linear):
+                layer.reset_parameters()
+
+    def _latent_params(self):
+        return [*self.bos.values(), self.latent_pos] if self.latent is not None else []
+
+    # ---- the prefix: text + o_t
+
+    def prefix(self, rgb: torch.Tensor, texts: list[str]) -> tuple[torch.Tensor, torch.Tensor]:
+        """rgb (B, 3, S, S) uint8, texts -> tokens (B, Lt + V, W), key-valid mask (B, Lt + V)."""
+        feats, text_mask = self.text(texts)  # (B, Lt, Dt), (B, Lt)
+        text = self.text_proj(feats) + self.text_pos
+        keep = text_mask.any(0)  # drop padding columns no sample uses (exact: they are never attended)
+        if not keep.all():
+            text, text_mask = text[:, keep], text_mask[:, keep]
+        vis = self.image(rgb.float() / 255.0)  # (B, V', F)
+        if self.cfg.visual_pool:
+            vis = _visual_pool(vis, self.cfg.visual_pool, self.image.has_cls)
+        vis = self.visual_proj(vis) + self.visual_pos
+        valid = torch.cat([text_mask, torch.ones(vis.shape[:2], dtype=torch.bool, device=vis.device)], dim=1)
+        return torch.cat([text, vis], dim=1), valid
+
+    def latent_tokens(self, bos: str, codes: torch.Tensor | None, code: str) -> torch.Tensor:
+        """[BOS_bos, E(codes_1..codes_n)] + slot positions: (B, 1 + n, W); codes (B, n) of `code`."""
+        b = 1 if codes is None else len(codes)
+        x = self.bos[bos].expand(b, -1, -1)
+        if codes is not None and codes.shape[1]:
+            x = torch.cat([x, self.code_embed[code](codes)], dim=1)
+        return x + self.latent_pos[:, : x.shape[1]]
+
+    def input_code(self, target: str) -> str:
+        mode = self.latent.mode
+        return LATENT_INPUTS[mode][target if target in LATENT_INPUTS[mode] else self.latent.primary]
+
+    # ---- training forward
+
+    def forward(self, rgb, texts, target: str | None, codes_in: torch.Tensor | None, with_actions: bool,
+                block_latents: torch.Tensor | None = None) -> dict:  # fmt: skip
+        """One pass over a batch.
+
+        target: the BOS to use (a target modality or MULTI), None = no latent segment at all.
+        codes_in: (B, N) input codes (teacher forcing); with actions all N are fed, else N - 1.
+        block_latents: (B,) bool, action queries of these samples cannot see the latent segment.
+        -> logits {target: (B, N, K)}, arm (B, k, n_arm) normalised, gripper (B, k) logits."""
+        x, valid = self.prefix(rgb, texts)
+        b, n_prefix = x.shape[:2]
+        parts, n_lat = [x], 0
+        if target is not None:
+            n = self.latent.queries
+            fed = codes_in if with_actions else codes_in[:, : n - 1]
+            code = self.input_code(self.targets[0] if target == MULTI else target)
+            lat = self.latent_tokens(target, fed, code)
+            parts.append(lat)
+            n_lat = lat.shape[1]
+        if with_actions:
+            parts.append(self.action_queries.expand(b, -1, -1))
+        x = torch.cat(parts, dim=1)
+        t = x.shape[1]
+        mask = torch.ones(t, t, dtype=torch.bool, device=x.device).tril()[None, None]  # (1, 1, T, T) causal
+        keys = torch.cat([valid, torch.ones(b, t - n_prefix, dtype=torch.bool, device=x.device)], dim=1)
+        mask = mask & keys[:, None, None, :]
+        if with_actions and n_lat and block_latents is not None:
+            rows = torch.zeros(t, dtype=torch.bool, device=x.device)
+            rows[n_prefix + n_lat :] = True
+            cols = torch.zeros(t, dtype=torch.bool, device=x.device)
+            cols[n_prefix : n_prefix + n_lat] = True
+            hide = rows[:, None] & cols[None, :] & block_latents.view(b, 1, 1, 1)  # (B, 1, T, T)
+            mask = mask & ~hide
+        h = self.gpt(x, mask=mask)
+        out = {}
+        if target is not None:
+            slots = h[:, n_prefix : n_prefix + self.latent.queries]  # outputs at BOS, z_1 .. z_{N-1}
+            heads = self.targets if target == MULTI else [target]
+            out["logits"] = {m: self.heads[m](slots) for m in heads}
+        if with_actions:
+            out.update(self.action_out(h[:, -self.chunk :]))
+        return out
+
+    def action_out(self, h: torch.Tensor) -> dict:
+        """(B, k, W) action-query outputs -> arm (B, k, n_arm) normalised, gripper (B, k) logits."""
+        f = self.action_mlp(h)
+        out = {"arm": self.arm_head(f)}
+        if self.gripper_head is not None:
+            out["gripper"] = self.gripper_head(f)[..., 0]
+        return out
+
+    # ---- inference
+
+    @torch.no_grad()
+    def generate(self, rgb, texts, decode: bool = True, use_cache: bool = True) -> dict:
+        """Greedy latent decoding (or none), then the action chunk.
+
+        -> arm (B, k, n_arm) normalised, gripper (B, k) logits, codes (B, N) when decoded."""
+        x, valid = self.prefix(rgb, texts)
+        b = len(x)
+        queries = self.action_queries.expand(b, -1, -1)
+        if not decode or self.latent is None:
+            return self.action_out(self._run(torch.cat([x, queries], 1), valid, None)[:, -self.chunk :])
+        m = self.latent.primary
+        code = self.input_code(m)
+        codes = torch.zeros(b, 0, dtype=torch.long, device=x.device)
+        if not use_cache:  # full recompute each step (the benchmark's baseline)
+            for _ in range(self.latent.queries):
+                h = self._run(torch.cat([x, self.latent_tokens(m, codes, code)], 1), valid, None)
+                codes = torch.cat([codes, self.heads[m](h[:, -1]).argmax(-1, keepdim=True)], 1)
+            seq = torch.cat([x, self.latent_tokens(m, codes, code), queries], 1)
+            return {**self.action_out(self._run(seq, valid, None)[:, -self.chunk :]), "codes": codes}
+        cache = KVCache()
+        h = self._run(torch.cat([x, self.latent_tokens(m, None, code).expand(b, -1, -1)], 1), valid, cache)
+        for i in range(1, self.latent.queries + 1):
+            nxt = self.heads[m](h[:, -1]).argmax(-1, keepdim=True)  # z_i
+            codes = torch.cat([codes, nxt], 1)
+            step = self.code_embed[code](nxt) + self.latent_pos[:, i : i + 1]
+            if i == self.latent.queries:
+                step = torch.cat([step, queries], 1)  # last latent + the action queries together
+            h = self._run(step, valid, cache)
+        return {**self.action_out(h[:, -self.chunk :]), "codes": codes}
+
+    def _run(self, x: torch.Tensor, valid: torch.Tensor, cache: KVCache | None) -> torch.Tensor:
+        """Causal pass over new tokens x (B, T, W) after `cache`'s; `valid` masks the text padding."""
+        b, t = x.shape[:2]
+        past = cache.length if cache is not None else 0
+        if t == 1 and bool(valid.all()):
+            return self.gpt(x, cache=cache)  # one new token, nothing to hide: no mask at all
+        total = past + t
+        keys = torch.ones(b, total, dtype=torch.bool, device=x.device)
+        keys[:, : valid.shape[1]] = valid
+        mask = torch.ones(t, total, dtype=torch.bool, device=x.device).tril(diagonal=past)[None, None]
+        return self.gpt(x, mask=mask & keys[:, None, None, :], cache=cache)
+
+    def actions(self, out: dict) -> torch.Tensor:
+        """Model outputs -> actions (B, k, A) in the dataset's units; gripper as -1 / +1."""
+        arm = out["arm"] * self.arm_std + self.arm_mean
+        if self.gripper_dim is None:
+            return arm
+        grip = torch.where(out["gripper"] > 0, 1.0, -1.0)[..., None]
+        g = self.gripper_dim
+        return torch.cat([arm[..., :g], grip, arm[..., g:]], dim=-1)
+
+    def trainable_state_dict(self) -> dict:
+        """State without the frozen text / image encoders (reloaded from their own directories)."""
+        skip = [f"{name}." for name, m in self.named_modules() if getattr(m, "frozen", False)]
+        return {k: v for k, v in self.state_dict().items() if not any(k.startswith(s) for s in skip)}

@@ -1,0 +1,201 @@
+"""Stage 2: latent pretraining of the UniLACT GPT (`unilact pretrain`), plus what stages 2 and 3
+share: building the policy from labels, saving / loading it, latent losses and accuracy."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from safetensors.torch import load_file, save_file
+
+from unilact.config import Config, PolicyConfig
+from unilact.data.cache import FrameCache, default_cache_dir
+from unilact.data.lerobot import atomic_path, write_json_atomic
+from unilact.data.windows import PolicyWindows, split_episodes
+from unilact.errors import ConfigError, UnilactError
+from unilact.models.policy import MULTI, TARGET_CODE, LatentSpec, UniLACT
+from unilact.train.loop import collate, is_main, prepare_run_dir, setup_distributed, to_device, train
+
+log = logging.getLogger(__name__)
+EVAL_SAMPLES = 512
+
+
+def core(model):
+    return model.module if hasattr(model, "module") else model
+
+
+# ---------------------------------------------------------------- labels -> targets
+
+
+def label_names(spec: LatentSpec, label_set: str) -> list[str]:
+    """Every label array a policy on `spec` reads: input codes and target codes."""
+    return [f"{label_set}/z_{c}" for c in spec.sizes]
+
+
+def batch_codes(batch: dict, label_set: str, code: str) -> torch.Tensor:
+    return batch["targets"][f"{label_set}/z_{code}"]
+
+
+def latent_loss(model, batch: dict, label_set: str, target: str, with_actions: bool = False,
+                block_latents: torch.Tensor | None = None) -> tuple[torch.Tensor, dict, dict]:  # fmt: skip
+    """Cross-entropy of the target tokens (teacher forced on the input codes) -> (loss, logs, out)."""
+    m = core(model)
+    code_in = m.input_code(m.targets[0] if target == MULTI else target)
+    out = model(batch["rgb"], batch["instruction"], target, batch_codes(batch, label_set, code_in), with_actions,
+                block_latents)  # fmt: skip
+    loss, logs = 0.0, {}
+    for t, logits in out["logits"].items():
+        y = batch_codes(batch, label_set, TARGET_CODE[t])  # (B, N)
+        ce = F.cross_entropy(logits.flatten(0, 1), y.flatten())
+        loss = loss + ce
+        logs[f"ce_{t}"] = ce.item()
+        logs[f"acc_{t}"] = (logits.argmax(-1) == y).float().mean().item()
+    return loss, logs, out
+
+
+@torch.no_grad()
+def latent_accuracy(model, dataset, idx: np.ndarray, label_set: str, batch_size: int = 64) -> dict:
+    """Held-out teacher-forced top-1 accuracy and cross-entropy per target modality."""
+    m = core(model)
+    device = next(m.parameters()).device
+    sums: dict[str, float] = {}
+    for t in m.targets:
+        for start in range(0, len(idx), batch_size):
+            batch = to_device(collate([dataset[int(i)] for i in idx[start : start + batch_size]]), device)
+            _, logs, _ = latent_loss(m, batch, label_set, t)
+            for k, v in logs.items():
+                sums[k] = sums.get(k, 0.0) + v * len(batch["rgb"])
+    return {k: v / len(idx) for k, v in sums.items()}
+
+
+# ---------------------------------------------------------------- saving and loading
+
+
+def save_policy(model: UniLACT, run: Path, meta: dict) -> None:
+    """model.safetensors (frozen text / image encoders left out) + config.json, atomically."""
+    state = {k: v.detach().cpu().contiguous() for k, v in model.trainable_state_dict().items()}
+    with atomic_path(run / "model.safetensors") as tmp:
+        save_file(state, str(tmp))
+    latent = dataclasses.asdict(model.latent) if model.latent is not None else None
+    write_json_atomic(run / "config.json", {
+        "type": "unilact_policy", "policy": dataclasses.asdict(model.cfg), "latent": latent,
+        "action_dim": model.action_dim, "chunk": model.chunk, "targets": model.targets, **meta})  # fmt: skip
+
+
+def read_policy_meta(run: str | Path) -> dict:
+    run = Path(run)
+    if not (run / "config.json").is_file() or not (run / "model.safetensors").is_file():
+        raise ConfigError(f"{run}: not a trained policy (config.json / model.safetensors missing)")
+    meta = json.loads((run / "config.json").read_text())
+    if meta.get("type") != "unilact_policy":
+        raise ConfigError(f"{run / 'config.json'}: type {meta.get('type')!r} is not 'unilact_policy'")
+    return meta
+
+
+def build_policy(meta: dict, policy_cfg: PolicyConfig | None = None, targets: list[str] | None = None) -> UniLACT:
+    """A policy of the shape `meta` (a config.json) describes; `policy_cfg` / `targets` override."""
+    cfg = policy_cfg or PolicyConfig(**meta["policy"])
+    latent = LatentSpec(**meta["latent"]) if meta["latent"] else None
+    return UniLACT(cfg, latent, meta["action_dim"], meta["chunk"], targets or meta["targets"])
+
+
+def load_weights(model: UniLACT, run: str | Path, strict: bool = True) -> list[str]:
+    """Load run's model.safetensors into `model` -> keys of `model` it did not provide."""
+    path = Path(run) / "model.safetensors"
+    state = load_file(str(path))
+    own = model.trainable_state_dict()
+    unexpected = [k for k in state if k not in own]
+    bad = [k for k in state if k in own and state[k].shape != own[k].shape]
+    missing = [k for k in own if k not in state]
+    if unexpected or bad or (strict and missing):
+        raise ConfigError(f"{path}: does not fit this policy (missing {missing[:4]}, unexpected {unexpected[:4]}, "
+                          f"wrong shape {bad[:4]})")  # fmt: skip
+    model.load_state_dict(state, strict=False)
+    return missing
+
+
+def load_policy(run: str | Path, device: str = "cpu") -> tuple[UniLACT, dict]:
+    meta = read_policy_meta(run)
+    model = build_policy(meta)
+    load_weights(model, run)
+    return model.to(device).eval(), meta
+
+
+# ---------------------------------------------------------------- training
+
+
+def policy_data(cache: FrameCache, cfg: Config, section: str, roles, labels: list[str]):
+    """(train windows, held-out windows, train episodes, held-out episodes, evaluation indices)."""
+    tcfg = getattr(cfg, section)
+    train_eps, val_eps = split_episodes(cache, tcfg.holdout, seed=tcfg.seed, roles=roles)
+    if not train_eps:
+        raise UnilactError(f"{cache.path}: no episodes with role {'/'.join(roles)} for {section}")
+    train_set = PolicyWindows(cache, cfg.data.action_chunk, roles=roles, episodes=train_eps, labels=labels,
+                              shift=cfg.data.augment_shift, seed=tcfg.seed)  # fmt: skip
+    val_set = PolicyWindows(cache, cfg.data.action_chunk, roles=roles, episodes=val_eps or train_eps, labels=labels)
+    if len(train_set) == 0:
+        raise UnilactError(f"{cache.path}: no labelled frames for {section}; run `unilact label` first")
+    idx = np.linspace(0, len(val_set) - 1, min(EVAL_SAMPLES, len(val_set))).astype(int)
+    return train_set, val_set, train_eps, val_eps, idx
+
+
+def labelled_cache(lam_run: str | Path, dataset: str | Path, progress: bool) -> tuple[FrameCache, str]:
+    """Rank 0 makes sure the dataset carries this LAM's labels; the other ranks then open it."""
+    from unilact.train.stage1 import default_label_set, ensure_labels
+
+    _, world, _ = setup_distributed()
+    if is_main():
+        cache, name = ensure_labels(lam_run, dataset, progress=progress)
+    if world > 1:
+        torch.distributed.barrier()
+    if not is_main():
+        cache, name = FrameCache(default_cache_dir(dataset)), default_label_set(lam_run)
+    return cache, name
+
+
+def pretrain(lam_run: str | Path, dataset: str | Path, out: str | Path, cfg: Config, progress: bool = True,
+             stop_after: int | None = None) -> Path:  # fmt: skip
+    """Stage 2 into run directory `out` (resumed when it holds a checkpoint) -> out."""
+    out = Path(out)
+    if is_main():
+        prepare_run_dir(out, cfg, ("policy", "pretrain", "data"))
+    cache, label_set = labelled_cache(lam_run, dataset, progress)
+    spec = LatentSpec.from_label_set(cache.label_set(label_set))
+    targets = spec.resolve(cfg.policy.targets, "policy.targets")
+    if cfg.policy.task == MULTI and len({core_input(spec, t) for t in targets}) > 1:
+        raise ConfigError(f"policy.task='multi' needs one input code for all targets; a {spec.mode!r} LAM has several")
+    log.info("stage 2: %s LAM, targets %s (%s-task)", spec.mode, targets, cfg.policy.task)
+    labels = label_names(spec, label_set)
+    train_set, val_set, train_eps, val_eps, eval_idx = policy_data(cache, cfg, "pretrain", ("video", "demo"), labels)
+    torch.manual_seed(cfg.pretrain.seed)
+    model = UniLACT(cfg.policy, spec, cache.actions.shape[1], cfg.data.action_chunk, targets)
+    meta = {"stage": "pretrain", "lam": str(Path(lam_run).resolve()), "label_set": label_set,
+            "dataset": str(dataset), "data": dataclasses.asdict(cfg.data), "resolution": cache.resolution,
+            "train_episodes": train_eps, "val_episodes": val_eps}  # fmt: skip
+
+    def step_loss(m, batch, step):
+        target = MULTI if cfg.policy.task == MULTI else targets[step % len(targets)]
+        loss, logs, _ = latent_loss(m, batch, label_set, target)
+        return loss, {"loss": loss.item(), **logs}
+
+    train(model, train_set, cfg.pretrain, out, step_loss,
+          evaluate=lambda m, step: latent_accuracy(m, val_set, eval_idx, label_set),
+          on_save=lambda m, step: save_policy(m, out, {**meta, "step": step}), progress=progress,
+          stop_after=stop_after, find_unused=True)  # fmt: skip
+    if is_main() and stop_after is None:
+        from unilact.eval.policy_report import majority_accuracy, write_policy_report
+
+        base = {t: majority_accuracy(val_set, f"{label_set}/z_{TARGET_CODE[t]}") for t in targets}
+        write_policy_report(out, "Stage 2: latent pretraining", {**meta, "step": cfg.pretrain.steps}, base)
+    return out
+
+
+def core_input(spec: LatentSpec, target: str) -> str:
+    from unilact.models.policy import LATENT_INPUTS
+
+    return LATENT_INPUTS[spec.mode][target]

@@ -1,0 +1,195 @@
+"""Stage 3: action fine-tuning of the UniLACT GPT (`unilact finetune`).
+
+Loss = latent_weight * L_latent (the fine-tuning targets, paper: u) + arm_weight * L1(arm deltas,
+normalised) + gripper_weight * BCE(gripper). With probability `policy.latent_mask_prob` a sample's
+action queries cannot see the latent segment, so the policy also acts without decoding latents.
+Only episodes marked `demo` are used. Three starting points:
+
+- `--init RUN2`: a stage-2 run (its LAM labels, heads and weights);
+- `--lam RUN`: from scratch, with the latent loss on that LAM's labels;
+- neither: from scratch without a latent segment (actions only).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from unilact.config import Config
+from unilact.data.cache import build_cache
+from unilact.errors import ConfigError, UnilactError
+from unilact.models.policy import TARGET_CODE, LatentSpec, UniLACT
+from unilact.train.loop import collate, is_main, prepare_run_dir, to_device, train
+from unilact.train.stage2 import (
+    core,
+    labelled_cache,
+    latent_loss,
+    load_weights,
+    policy_data,
+    read_policy_meta,
+    save_policy,
+)
+
+log = logging.getLogger(__name__)
+MIN_STD = 1e-3  # arm dims that never move are scaled by this, not by ~0
+
+
+def arm_stats(cache, episodes: list[int], gripper_dim: int | None) -> tuple[np.ndarray, np.ndarray]:
+    """Mean / std of the arm action dims over the given episodes' frames."""
+    acts = np.concatenate([cache.actions[e["start"] : e["start"] + e["length"]]
+                           for e in (cache.episodes[i] for i in episodes)])  # fmt: skip
+    if gripper_dim is not None:
+        acts = np.delete(acts, gripper_dim % acts.shape[1], axis=1)
+    return acts.mean(0), np.maximum(acts.std(0), MIN_STD)
+
+
+def split_actions(model: UniLACT, actions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """(B, k, A) dataset actions -> normalised arm (B, k, n_arm), gripper labels in {0, 1} or None."""
+    g = model.gripper_dim
+    if g is None:
+        return (actions - model.arm_mean) / model.arm_std, None
+    arm = torch.cat([actions[..., :g], actions[..., g + 1 :]], dim=-1)
+    return (arm - model.arm_mean) / model.arm_std, (actions[..., g] > 0).float()
+
+
+def action_loss(model, out: dict, batch: dict) -> tuple[torch.Tensor, dict]:
+    """Masked L1 on the normalised arm deltas and BCE on the gripper."""
+    m, cfg = core(model), core(model).cfg
+    arm_y, grip_y = split_actions(m, batch["actions"])
+    mask = batch["action_mask"].float()  # (B, k)
+    denom = mask.sum().clamp(min=1.0)
+    l1 = ((out["arm"] - arm_y).abs().mean(-1) * mask).sum() / denom
+    loss, logs = cfg.arm_weight * l1, {"l1_arm": l1.item()}
+    if grip_y is not None:
+        bce = (F.binary_cross_entropy_with_logits(out["gripper"], grip_y, reduction="none") * mask).sum() / denom
+        loss = loss + cfg.gripper_weight * bce
+        logs["bce_gripper"] = bce.item()
+    return loss, logs
+
+
+@torch.no_grad()
+def action_metrics(model, dataset, idx: np.ndarray, label_set: str | None, batch_size: int = 64) -> dict:
+    """Held-out demos: L1 of the arm actions in dataset units and gripper accuracy, acting with
+    decoded latents and without; plus teacher-forced latent accuracy of the fine-tuning targets."""
+    m = core(model)
+    device = next(m.parameters()).device
+    sums: dict[str, float] = {}
+    count = 0.0
+    for start in range(0, len(idx), batch_size):
+        batch = to_device(collate([dataset[int(i)] for i in idx[start : start + batch_size]]), device)
+        mask = batch["action_mask"]
+        n = mask.sum().item()
+        if n == 0:
+            continue
+        for mode, decode in (("decode", True), ("skip", False)):
+            if mode == "decode" and m.latent is None:
+                continue
+            pred = m.actions(m.generate(batch["rgb"], batch["instruction"], decode=decode))
+            err = (pred - batch["actions"]).abs()
+            g = m.gripper_dim
+            arm_err = torch.cat([err[..., :g], err[..., g + 1 :]], -1) if g is not None else err
+            sums[f"l1_arm_{mode}"] = sums.get(f"l1_arm_{mode}", 0.0) + arm_err.mean(-1)[mask].sum().item()
+            if g is not None:
+                right = (pred[..., g] > 0) == (batch["actions"][..., g] > 0)
+                sums[f"gripper_acc_{mode}"] = sums.get(f"gripper_acc_{mode}", 0.0) + right[mask].sum().item()
+        count += n
+    out = {k: v / max(count, 1.0) for k, v in sums.items()}
+    if label_set is not None and m.latent is not None:
+        for t in finetune_targets(m):
+            tf = 0.0
+            for start in range(0, len(idx), batch_size):
+                batch = to_device(collate([dataset[int(i)] for i in idx[start : start + batch_size]]), device)
+                _, logs, _ = latent_loss(m, batch, label_set, t)
+                tf += logs[f"acc_{t}"] * len(batch["rgb"])
+            out[f"acc_{t}"] = tf / len(idx)
+    return out
+
+
+def finetune_targets(model: UniLACT) -> list[str]:
+    return model.latent.resolve(model.cfg.finetune_targets, "policy.finetune_targets") if model.latent else []
+
+
+def finetune(dataset: str | Path, out: str | Path, cfg: Config, init: str | Path | None = None,
+             lam_run: str | Path | None = None, progress: bool = True, stop_after: int | None = None) -> Path:  # fmt: skip
+    """Stage 3 into run directory `out` (resumed when it holds a checkpoint) -> out."""
+    out = Path(out)
+    init_meta = read_policy_meta(init) if init else None
+    if init_meta is not None:
+        if lam_run and Path(lam_run).resolve() != Path(init_meta["lam"]):
+            raise ConfigError(f"--lam {lam_run} differs from the LAM the --init run was pretrained on ({init_meta['lam']})")
+        lam_run = init_meta["lam"]
+        keep = {k: v for k, v in dataclasses.asdict(cfg.policy).items() if k in FINETUNE_ONLY}
+        cfg = dataclasses.replace(cfg, policy=dataclasses.replace(type(cfg.policy)(**init_meta["policy"]), **keep))
+    if is_main():
+        prepare_run_dir(out, cfg, ("policy", "finetune", "data"))
+    if lam_run is not None:
+        cache, label_set = labelled_cache(lam_run, dataset, progress)
+        spec = LatentSpec.from_label_set(cache.label_set(label_set))
+    else:
+        cache = build_cache(dataset, None, cfg.data, progress=progress and is_main())
+        label_set, spec = None, None
+    labels = [f"{label_set}/z_{c}" for c in spec.sizes] if spec else []
+    train_set, val_set, train_eps, val_eps, eval_idx = policy_data(cache, cfg, "finetune", ("demo",), labels)
+    if not any(cache.episodes[i]["has_actions"] for i in train_eps):
+        raise UnilactError(f"{dataset}: the demo episodes carry no actions; nothing to fine-tune on")
+    torch.manual_seed(cfg.finetune.seed)
+    if init_meta is not None:
+        targets = init_meta["targets"]
+    else:
+        targets = spec.resolve(cfg.policy.finetune_targets, "policy.finetune_targets") if spec else []
+    model = UniLACT(cfg.policy, spec, cache.actions.shape[1], cfg.data.action_chunk,
+                    targets or ([spec.primary] if spec else []))
+    if init_meta is not None:
+        if init_meta["action_dim"] != model.action_dim or init_meta["chunk"] != model.chunk:
+            log.info("action head re-initialised: %s", "action_dim / chunk differ from the --init run")
+        missing = load_weights(model, init, strict=False)
+        log.info("initialised from %s (%d tensors left at init: %s)", init, len(missing), missing[:4])
+    mean, std = arm_stats(cache, train_eps, model.gripper_dim)
+    model.arm_mean.copy_(torch.from_numpy(mean))
+    model.arm_std.copy_(torch.from_numpy(std))
+    ft_targets = finetune_targets(model)
+    meta = {"stage": "finetune", "lam": str(Path(lam_run).resolve()) if lam_run else None, "label_set": label_set,
+            "init": str(Path(init).resolve()) if init else None, "dataset": str(dataset),
+            "data": dataclasses.asdict(cfg.data), "resolution": cache.resolution,
+            "train_episodes": train_eps, "val_episodes": val_eps}  # fmt: skip
+
+    def step_loss(m, batch, step):
+        b = len(batch["rgb"])
+        if ft_targets:
+            block = torch.rand(b, device=batch["rgb"].device) < cfg.policy.latent_mask_prob
+            target = ft_targets[step % len(ft_targets)]
+            lat, logs, out = latent_loss(m, batch, label_set, target, with_actions=True, block_latents=block)
+        else:
+            out, lat, logs = m(batch["rgb"], batch["instruction"], None, None, True), 0.0, {}
+        act, act_logs = action_loss(m, out, batch)
+        loss = cfg.policy.latent_weight * lat + act
+        return loss, {"loss": loss.item(), **logs, **act_logs}
+
+    train(model, train_set, cfg.finetune, out, step_loss,
+          evaluate=lambda m, step: action_metrics(m, val_set, eval_idx, label_set),
+          on_save=lambda m, step: save_policy(m, out, {**meta, "step": step}), progress=progress,
+          stop_after=stop_after, find_unused=True)  # fmt: skip
+    if is_main() and stop_after is None:
+        from unilact.eval.policy_report import majority_accuracy, write_policy_report
+
+        base = {t: majority_accuracy(val_set, f"{label_set}/z_{TARGET_CODE[t]}") for t in ft_targets}
+        report_meta = {**meta, "step": cfg.finetune.steps, "mean_action_l1": mean_action_l1(model, val_set, eval_idx)}
+        write_policy_report(out, "Stage 3: action fine-tuning", report_meta, base)
+    return out
+
+
+def mean_action_l1(model: UniLACT, dataset, idx: np.ndarray) -> float:
+    """Held-out arm L1 of always predicting the training-mean arm action (the floor to beat)."""
+    batch = collate([dataset[int(i)] for i in idx])
+    arm, _ = split_actions(model, batch["actions"])
+    arm = arm * model.arm_std  # normalised -> dataset units, centred on the mean
+    return float(arm.abs().mean(-1)[batch["action_mask"]].mean())
+
+
+# Policy settings a fine-tuning run may change on top of its --init run (the rest is the architecture).
+FINETUNE_ONLY = {"finetune_targets", "latent_mask_prob", "arm_weight", "gripper_weight", "latent_weight", "dropout"}

@@ -1,0 +1,301 @@
+"""Stages 2-3 (the UniLACT GPT): attention structure, KV cache, learning, saving and the Policy API."""
+
+import dataclasses
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+from fixtures.tiny_models import save_tiny_text_model
+from test_lerobot import make_episode, write_dataset
+from test_stage1 import tiny_cfg
+from unilact.config import Config, DataConfig, PolicyConfig, TrainConfig
+from unilact.data.cache import FrameCache, default_cache_dir
+from unilact.errors import ConfigError
+from unilact.models.policy import LatentSpec, UniLACT
+from unilact.models.text import TextEncoder
+from unilact.policy import Policy
+from unilact.train.stage1 import train_lam
+from unilact.train.stage2 import load_policy, pretrain
+from unilact.train.stage3 import finetune
+
+SPEC = LatentSpec("unilarn", 4, {"rgb": 16, "depth": 16, "unified": 16})
+
+
+@pytest.fixture(scope="module")
+def text_dir(tmp_path_factory):
+    return save_tiny_text_model(tmp_path_factory.mktemp("text") / "bert")
+
+
+def tiny_policy_cfg(text_dir, **kw) -> PolicyConfig:
+    base = dict(text_dir=str(text_dir), image_size=32, patch=8, enc_width=32, enc_depth=1, enc_heads=2, width=32,
+                depth=2, heads=2, mlp_hidden=32, dropout=0.0)  # fmt: skip
+    return PolicyConfig(**{**base, **kw})
+
+
+def tiny_model(text_dir, spec=SPEC, targets=("u", "r", "d"), **kw) -> UniLACT:
+    torch.manual_seed(0)
+    return UniLACT(tiny_policy_cfg(text_dir, **kw), spec, 4, 5, list(targets)).eval()
+
+
+def inputs(b=3, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    rgb = torch.randint(0, 256, (b, 3, 32, 32), dtype=torch.uint8, generator=g)
+    texts = ["open the drawer", "push", "reach the button door window"][:b]
+    return rgb, texts, torch.randint(0, 16, (b, 4), generator=g)
+
+
+def test_kv_cache_decoding_matches_full_recompute(text_dir):
+    model = tiny_model(text_dir)
+    rgb, texts, _ = inputs()
+    cached, full = model.generate(rgb, texts, use_cache=True), model.generate(rgb, texts, use_cache=False)
+    assert torch.equal(cached["codes"], full["codes"])
+    torch.testing.assert_close(cached["arm"], full["arm"], rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(cached["gripper"], full["gripper"], rtol=1e-5, atol=1e-6)
+    # greedy decoding is the argmax of the teacher-forced pass over its own codes
+    tf = model(rgb, texts, "u", cached["codes"], True, torch.zeros(3, dtype=torch.bool))
+    assert torch.equal(tf["logits"]["u"].argmax(-1), cached["codes"])
+    torch.testing.assert_close(tf["arm"], cached["arm"], rtol=1e-5, atol=1e-6)
+
+
+def test_latent_prediction_is_causal(text_dir):
+    model = tiny_model(text_dir)
+    rgb, texts, codes = inputs()
+    a = model(rgb, texts, "r", codes, False)["logits"]["r"]
+    changed = codes.clone()
+    changed[:, 2:] = (changed[:, 2:] + 5) % 16
+    b = model(rgb, texts, "r", changed, False)["logits"]["r"]
+    torch.testing.assert_close(a[:, :3], b[:, :3])  # slot i sees z_1..z_i only
+    assert not torch.allclose(a[:, 3], b[:, 3])
+
+
+def test_blocked_action_queries_ignore_the_latents_and_skip_mode_equals_blocking(text_dir):
+    model = tiny_model(text_dir)
+    rgb, texts, codes = inputs()
+    other = (codes + 7) % 16
+    block = torch.ones(3, dtype=torch.bool)
+    free = torch.zeros(3, dtype=torch.bool)
+    blocked = [model(rgb, texts, "u", c, True, block)["arm"] for c in (codes, other)]
+    seen = [model(rgb, texts, "u", c, True, free)["arm"] for c in (codes, other)]
+    torch.testing.assert_close(blocked[0], blocked[1])
+    assert not torch.allclose(seen[0], seen[1])
+    torch.testing.assert_close(model.generate(rgb, texts, decode=False)["arm"], blocked[0], rtol=1e-5, atol=1e-6)
+
+
+def test_text_padding_is_never_attended(text_dir):
+    model = tiny_model(text_dir)
+    rgb, _, codes = inputs(b=1)
+    short = model(rgb, ["push"], "u", codes, True)["arm"]
+    model.text._memo["push"] = model.text._memo["push"].clone()  # same sentence, pad rows filled with junk:
+    feats, mask = model.text(["push"])
+    assert mask.sum() < mask.numel()
+    orig = model.text.forward
+
+    def junk_pads(texts):
+        f, m = orig(texts)
+        return torch.where(m[..., None], f, torch.randn_like(f) * 10), m
+
+    model.text.forward = junk_pads
+    torch.testing.assert_close(model(rgb, ["push"], "u", codes, True)["arm"], short)
+
+
+@pytest.mark.parametrize("mode, wanted, expect", [
+    ("unilarn", ["u", "r", "d"], ["u", "r", "d"]), ("unified", ["u", "r", "d"], ["u"]),
+    ("rgb", ["u"], ["r"]), ("rgb+depth", ["u", "r", "d"], ["r", "d"]), ("depth", ["u", "d"], ["d"])])  # fmt: skip
+def test_lam_modes_map_onto_targets(mode, wanted, expect):
+    assert LatentSpec(mode, 4, {}).resolve(wanted, "policy.targets") == expect
+
+
+def test_unsupported_targets_are_an_error():
+    with pytest.raises(ConfigError, match="only provides"):
+        LatentSpec("unified", 4, {}).resolve(["r", "d"], "policy.targets")
+    with pytest.raises(ConfigError, match="not among"):
+        PolicyConfig(targets=["x"])
+
+
+def test_tiny_model_overfits_one_batch(text_dir):
+    """Latent cross-entropy from ln(16) = 2.77 to < 0.05 and arm L1 < 0.05 on one batch."""
+    from unilact.train.stage2 import latent_loss
+    from unilact.train.stage3 import action_loss
+
+    model = tiny_model(text_dir).train()
+    rgb, texts, codes = inputs(b=3)
+    actions = torch.rand(3, 5, 4) * 2 - 1
+    batch = {"rgb": rgb, "instruction": texts, "targets": {"s/z_unified": codes}, "actions": actions,
+             "action_mask": torch.ones(3, 5, dtype=torch.bool)}  # fmt: skip
+    opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=3e-3)
+    for _ in range(250):
+        lat, logs, out = latent_loss(model, batch, "s", "u", with_actions=True, block_latents=torch.zeros(3).bool())
+        act, act_logs = action_loss(model, out, batch)
+        (lat + act).backward()
+        opt.step()
+        opt.zero_grad()
+    assert logs["ce_u"] < 0.05 and logs["acc_u"] == 1.0, logs
+    assert act_logs["l1_arm"] < 0.05 and act_logs["bce_gripper"] < 0.5, act_logs
+
+
+# ---------------------------------------------------------------- the stages end to end, tiny
+
+
+@pytest.fixture(scope="module")
+def data_and_lam(tmp_path_factory):
+    rng = np.random.default_rng(0)
+    root = tmp_path_factory.mktemp("s23")
+    eps = [make_episode(rng, t=18, index=i, role=("demo", "video")[i % 2]) for i in range(4)]
+    dataset = write_dataset(root / "ds", eps)
+    lam = train_lam(dataset, root / "lam", tiny_cfg(steps=3), progress=False)
+    return dataset, lam
+
+
+def stage_cfg(text_dir, steps=6, holdout=0.0, **policy) -> Config:
+    tc = TrainConfig(steps=steps, batch_size=8, warmup_steps=2, eval_every=steps, ckpt_every=steps, log_every=1,
+                     holdout=holdout, lr=1e-3)  # fmt: skip
+    return Config(data=DataConfig(resolution=32, frame_offset=2, augment_shift=0, action_chunk=5),
+                  policy=tiny_policy_cfg(text_dir, **policy), pretrain=tc, finetune=tc)  # fmt: skip
+
+
+def test_pretrain_then_finetune_then_act(data_and_lam, text_dir, tmp_path):
+    dataset, lam = data_and_lam
+    cfg = stage_cfg(text_dir)
+    run2 = pretrain(lam, dataset, tmp_path / "pre", cfg, progress=False)
+    lines = [json.loads(x) for x in (run2 / "metrics.jsonl").read_text().splitlines()]
+    assert {"train/ce_u", "train/ce_r", "train/ce_d"} <= set().union(*lines)  # single-task: u, r, d in turn
+    assert {"eval/acc_u", "eval/acc_r", "eval/acc_d"} <= set(lines[-1])
+    run3 = finetune(dataset, tmp_path / "ft", cfg, init=run2, progress=False)
+    meta = json.loads((run3 / "config.json").read_text())
+    assert meta["stage"] == "finetune" and meta["init"] == str(run2.resolve())
+    evals = [json.loads(x) for x in (run3 / "metrics.jsonl").read_text().splitlines() if "eval/" in x]
+    assert {"eval/l1_arm_decode", "eval/l1_arm_skip", "eval/gripper_acc_skip", "eval/acc_u"} <= set(evals[-1])
+    policy = Policy.from_pretrained(run3)
+    frame = np.zeros((64, 48, 3), np.uint8)  # any camera size: resized like the cache
+    assert policy.act(frame, "do thing 0").shape == (5, 4)
+    assert policy.act(np.stack([frame] * 3), ["do thing 0"] * 3, decode=False).shape == (3, 5, 4)
+    chunk = policy.act(frame, "do thing 0")
+    assert set(np.unique(chunk[:, 3])) <= {-1.0, 1.0}  # the gripper comes back as -1 / +1
+
+
+def test_finetune_uses_only_demo_episodes(data_and_lam, text_dir, tmp_path):
+    dataset, lam = data_and_lam
+    run = finetune(dataset, tmp_path / "ft", stage_cfg(text_dir, steps=2), lam_run=lam, progress=False)
+    meta = json.loads((run / "config.json").read_text())
+    cache = FrameCache(default_cache_dir(dataset))
+    assert meta["train_episodes"] and all(cache.episodes[i]["role"] == "demo" for i in meta["train_episodes"])
+
+
+def demo_episode(t=14):
+    """A demo like a scripted one: a block moves across the image, the actions follow smoothly in
+    time and the gripper closes halfway."""
+    from unilact.data.episode import Episode
+
+    rgb = np.full((t, 32, 32, 3), 60, np.uint8)
+    phase = np.linspace(0, np.pi, t)
+    for k in range(t):
+        y, x = 4 + (k * 2) % 22, 2 + k * 2
+        rgb[k, y : y + 8, x : x + 8] = (250, 200, 40)
+    actions = np.stack([np.cos(phase), np.sin(phase), np.cos(2 * phase), np.where(phase > 1.5, 1.0, -1.0)], 1)
+    return Episode(rgb=rgb, depth=np.full((t, 32, 32), 1.0, np.float32), actions=actions.astype(np.float32),
+                   states=np.zeros((t, 39), np.float32), success=np.arange(t) >= t - 2, instruction="do thing 0",
+                   task="task-0", fps=80, role="demo", index=0)  # fmt: skip
+
+
+def test_policy_predicts_a_single_demo_back(tmp_path, text_dir):
+    """One demo episode, fine-tuned from scratch (no latents): its own frames give back its actions."""
+    ep = demo_episode()
+    dataset = write_dataset(tmp_path / "one", [ep])
+    cfg = stage_cfg(text_dir, steps=250)
+    cfg.finetune = dataclasses.replace(cfg.finetune, lr=3e-3, warmup_steps=10, eval_every=250)
+    cfg.policy = dataclasses.replace(cfg.policy, gripper_weight=1.0)
+    run = finetune(dataset, tmp_path / "ft", cfg, progress=False)
+    policy = Policy.from_pretrained(run)
+    cache = FrameCache(default_cache_dir(dataset))
+    pred = policy.act(np.asarray(cache.rgb[:10]), [ep.instruction] * 10)  # (10, 5, 4)
+    truth = np.stack([cache.actions[t : t + 5] for t in range(10)])
+    arm_l1 = np.abs(pred[..., :3] - truth[..., :3]).mean()
+    grip_acc = ((pred[..., 3] > 0) == (truth[..., 3] > 0)).mean()
+    assert arm_l1 < 0.1, arm_l1  # actions are uniform in [-1, 1]: guessing the mean gives ~0.5
+    assert grip_acc > 0.9, grip_acc
+
+
+def test_from_pretrained_gives_bit_identical_actions_in_a_new_process(data_and_lam, text_dir, tmp_path):
+    dataset, lam = data_and_lam
+    run = finetune(dataset, tmp_path / "ft", stage_cfg(text_dir, steps=3), lam_run=lam, progress=False)
+    frames = np.random.default_rng(0).integers(0, 256, (2, 32, 32, 3), dtype=np.uint8)
+    np.save(tmp_path / "frames.npy", frames)
+    here = Policy.from_pretrained(run).act(frames, ["do thing 0", "do thing 1"])
+    code = (f"import numpy as np; from unilact.policy import Policy; "
+            f"p = Policy.from_pretrained({str(run)!r}); "
+            f"np.save({str(tmp_path / 'out.npy')!r}, p.act(np.load({str(tmp_path / 'frames.npy')!r}), "
+            f"['do thing 0', 'do thing 1']))")  # fmt: skip
+    subprocess.run([sys.executable, "-c", code], check=True)
+    there = np.load(tmp_path / "out.npy")
+    assert there.dtype == here.dtype and np.array_equal(there, here)
+
+
+def test_saved_policy_leaves_out_frozen_encoders(data_and_lam, text_dir, tmp_path):
+    from safetensors.torch import load_file
+
+    dataset, lam = data_and_lam
+    run = finetune(dataset, tmp_path / "ft", stage_cfg(text_dir, steps=2), lam_run=lam, progress=False)
+    keys = load_file(str(run / "model.safetensors")).keys()
+    assert not any(k.startswith("text.") for k in keys)
+    assert {"arm_mean", "arm_std"} <= set(keys)
+    model, _ = load_policy(run)
+    assert model.arm_std.min() > 0
+
+
+def test_text_encoders_load_from_local_directories(tmp_path):
+    bert = TextEncoder.load(save_tiny_text_model(tmp_path / "b"), max_tokens=6)
+    t5 = TextEncoder.load(save_tiny_text_model(tmp_path / "t", kind="t5"), max_tokens=6)
+    for enc in (bert, t5):
+        feats, mask = enc(["open the drawer", "push the button door window close reach pick"])
+        assert feats.shape == (2, 6, 32) and mask.dtype == torch.bool
+        assert mask[0].sum() < mask[1].sum() == 6  # truncated at max_tokens, padding masked
+        assert (feats[~mask] == 0).all()
+    with pytest.raises(ConfigError, match="no config.json"):
+        TextEncoder.load(tmp_path / "nothing", 4)
+
+
+def test_pretrain_runs_as_two_ddp_processes(data_and_lam, text_dir, tmp_path):
+    """Single-task batches leave the other heads unused: DDP must still run and keep ranks equal."""
+    import torch.multiprocessing as mp
+
+    from test_stage1 import _free_port
+
+    dataset, lam = data_and_lam
+    pretrain(lam, dataset, tmp_path / "warm", stage_cfg(text_dir, steps=1), progress=False)  # labels made once
+    out = tmp_path / "ddp"
+    mp.spawn(_ddp_pretrain, args=(2, _free_port(), str(dataset), str(lam), str(text_dir), str(out)), nprocs=2,
+             join=True)  # fmt: skip
+    a, b = (torch.load(out / f"state.rank{r}.pt") for r in (0, 1))
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], rtol=0, atol=0, msg=f"{k} differs across ranks")
+    assert (out / "model.safetensors").is_file()
+
+
+def _ddp_pretrain(rank, world, port, dataset, lam, text_dir, out):
+    import os
+    from pathlib import Path
+
+    from unilact.train import stage2
+
+    os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), WORLD_SIZE=str(world), RANK=str(rank),
+                      LOCAL_RANK=str(rank))  # fmt: skip
+    torch.set_num_threads(1)
+    captured = {}
+    original = stage2.train
+
+    def capture(model, *args, **kwargs):
+        captured["model"] = original(model, *args, **kwargs)
+        return captured["model"]
+
+    stage2.train = capture
+    try:
+        stage2.pretrain(lam, dataset, Path(out), stage_cfg(text_dir, steps=4), progress=False)
+    finally:
+        stage2.train = original
+    torch.save(captured["model"].trainable_state_dict(), Path(out) / f"state.rank{rank}.pt")
+    torch.distributed.barrier()
+    torch.distributed.destroy_process_group()
