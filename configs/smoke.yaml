@@ -25,3 +25,33 @@ lam_train:
   ckpt_every: 10
   log_every: 5
   warmup_steps: 5
+policy:
+  image_size: 32
+  patch: 8
+  visual_pool: 0
+  enc_width: 32
+  enc_depth: 1
+  enc_heads: 2
+  width: 64
+  depth: 2
+  heads: 2
+  mlp_hidden: 64
+pretrain:
+  steps: 20
+  batch_size: 8
+  eval_every: 10
+  ckpt_every: 10
+  log_every: 5
+  warmup_steps: 5
+finetune:
+  steps: 20
+  batch_size: 8
+  eval_every: 10
+  ckpt_every: 10
+  log_every: 5
+  warmup_steps: 5
+eval:
+  tasks: [reach-v3, drawer-close-v3]
+  episodes: 2
+  max_steps: 100
+  videos_per_task: 1

@@ -1,0 +1,156 @@
+"""`unilact pipeline --out DIR`: every stage on the embedded Meta-World benchmark, resumable.
+
+    collect -> cache -> train-lam -> label -> pretrain -> finetune -> eval -> report.md
+
+plus the baselines of `eval.baselines` on the same data and seeds (`rgb`: a Moto-style RGB-only
+LAM through the same stages 2-3; `none`: fine-tuned from scratch without latents). Each stage
+writes `DIR/.done/<stage>.json` when it has finished; a stage with that marker is skipped, and a
+stage that was interrupted resumes from its own checkpoint. `DIR/pipeline.json` says which stage
+runs now and how long each took.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+from unilact.config import Config, dump_yaml
+from unilact.data.lerobot import write_json_atomic
+
+log = logging.getLogger(__name__)
+
+
+class Pipeline:
+    def __init__(self, out: str | Path, cfg: Config, progress: bool = True):
+        self.out, self.cfg, self.progress = Path(out), cfg, progress
+        self.out.mkdir(parents=True, exist_ok=True)
+        self.status_path = self.out / "pipeline.json"
+        self.status = json.loads(self.status_path.read_text()) if self.status_path.is_file() else {"stages": {}}
+        self.stages: list[tuple[str, Callable[[], object]]] = []
+
+    def add(self, name: str, fn: Callable[[], object]) -> None:
+        self.stages.append((name, fn))
+
+    def run(self) -> dict:
+        config = self.out / "config.yaml"
+        resolved = dump_yaml(self.cfg)
+        if config.is_file() and config.read_text() != resolved:
+            from unilact.errors import ConfigError
+
+            raise ConfigError(f"{self.out}: holds a pipeline run with other settings; choose another --out")
+        config.write_text(resolved)
+        for i, (name, fn) in enumerate(self.stages, 1):
+            marker = self.out / ".done" / f"{name}.json"
+            head = f"[{i}/{len(self.stages)}] {name}"
+            if marker.is_file():
+                print(f"{head}: done earlier, skipped", flush=True)
+                continue
+            print(f"{head} ...", flush=True)
+            self._set(name, {"state": "running", "started": time.time()})
+            t0 = time.perf_counter()
+            fn()
+            seconds = round(time.perf_counter() - t0, 1)
+            write_json_atomic(marker, {"seconds": seconds, "finished": time.time()})
+            self._set(name, {"state": "done", "seconds": seconds})
+            print(f"{head}: done in {seconds / 60:.1f} min", flush=True)
+        return self.status
+
+    def _set(self, name: str, value: dict) -> None:
+        self.status["stages"][name] = value
+        write_json_atomic(self.status_path, self.status)
+
+
+def build_pipeline(out: str | Path, cfg: Config, progress: bool = True) -> Pipeline:
+    from unilact.eval.rollout import evaluate
+    from unilact.policy import Policy
+    from unilact.sim.collect import collect
+    from unilact.train.stage1 import ensure_labels, train_lam
+    from unilact.train.stage2 import pretrain
+    from unilact.train.stage3 import finetune
+
+    out = Path(out)
+    data, p = out / "data", Pipeline(out, cfg, progress)
+    ev = cfg.eval
+
+    def run_eval(policy_dir: Path, name: str):
+        policy = Policy.from_pretrained(policy_dir, decode=ev.decode)
+        evaluate(policy, ev.tasks, out / name, episodes=ev.episodes, seen_tasks=cfg.collect.seen_tasks,
+                 max_steps=ev.max_steps, execute=ev.execute, seed=ev.seed, num_envs=ev.num_envs,
+                 videos_per_task=ev.videos_per_task, camera=cfg.collect.camera, resolution=cfg.collect.resolution,
+                 instructions=ev.instructions, progress=progress)  # fmt: skip
+
+    p.add("collect", lambda: collect(cfg.collect, data, resume=True, progress=progress))
+    variants = [("unilact", cfg.lam.mode)] + [(b, "rgb") for b in ev.baselines if b == "rgb"]
+    for name, mode in variants:
+        lam_cfg = dataclasses.replace(cfg, lam=dataclasses.replace(cfg.lam, mode=mode))
+        lam, pre, ft = out / f"lam-{name}", out / f"pretrain-{name}", out / f"finetune-{name}"
+        p.add(f"train-lam-{name}", lambda c=lam_cfg, r=lam: train_lam(data, r, c, progress=progress))
+        p.add(f"label-{name}", lambda r=lam: ensure_labels(r, data, progress=progress))
+        p.add(f"pretrain-{name}", lambda r=lam, o=pre: pretrain(r, data, o, cfg, progress=progress))
+        p.add(f"finetune-{name}", lambda i=pre, o=ft: finetune(data, o, cfg, init=i, progress=progress))
+        p.add(f"eval-{name}", lambda o=ft, n=name: run_eval(o, f"eval-{n}"))
+    if "none" in ev.baselines:
+        ft = out / "finetune-none"
+        p.add("finetune-none", lambda: finetune(data, ft, cfg, progress=progress))
+        p.add("eval-none", lambda: run_eval(ft, "eval-none"))
+    p.add("report", lambda: write_pipeline_report(out, cfg))
+    return p
+
+
+def write_pipeline_report(out: Path, cfg: Config) -> Path:
+    """report.md: the protocol, stage-1 latent quality, stage-2/3 held-out metrics, and success."""
+    from unilact.eval.rollout import write_eval_markdown
+    from unilact.sim.metaworld import resolve_tasks
+
+    status = json.loads((out / "pipeline.json").read_text())
+    tasks = resolve_tasks(cfg.collect.tasks)
+    seen = [t for t in tasks if t in cfg.collect.seen_tasks]
+    unseen = [t for t in tasks if t not in seen]
+    seconds = {k: v.get("seconds", 0) for k, v in status["stages"].items()}
+    lines = ["# UniLACT pipeline report", "",
+             f"Preset values: see `config.yaml`. Wall time of the stages on this machine: "
+             f"{sum(seconds.values()) / 60:.1f} min in total.", "",
+             "## Protocol", "",
+             f"- Seen tasks (action-labelled demos for fine-tuning): {', '.join(seen) or 'none'}.",
+             f"- Unseen tasks (action-free video only): {', '.join(unseen) or 'none'}.",
+             f"- Stages 1-2 use every episode (video and demo); stage 3 uses the `demo` episodes of the seen "
+             f"tasks ({cfg.collect.demo_fraction:.0%} of their episodes).",
+             f"- Evaluation: {cfg.eval.episodes} episodes per task on layout seeds disjoint from collection, "
+             f"{cfg.eval.max_steps}-step limit, success = the env's success flag; instructions: {cfg.eval.instructions}.",
+             ""]  # fmt: skip
+    results = {}
+    for name in ["unilact", *cfg.eval.baselines]:
+        path = out / f"eval-{name}" / "eval.json"
+        if path.is_file():
+            results[name] = json.loads(path.read_text())
+    if results:
+        lines += ["## Success rates", "", "| policy | seen | unseen | overall |", "|---|---|---|---|"]
+        label = {"unilact": f"UniLACT ({cfg.lam.mode} latents)", "rgb": "RGB-only latents (Moto-style)",
+                 "none": "no latent pretraining"}  # fmt: skip
+        for name, r in results.items():
+            lines.append(f"| {label[name]} | {r['seen']:.3f} | {r['unseen']:.3f} | {r['overall']:.3f} |")
+        lines.append("")
+        for name, r in results.items():
+            lines += [f"### {label[name]}", "", write_eval_markdown(r), "",
+                      f"![success](eval-{name}/success.png)", ""]  # fmt: skip
+    for name in ["unilact", *[b for b in cfg.eval.baselines if b == "rgb"]]:
+        for stage in (f"lam-{name}/lam_report.md", f"pretrain-{name}/report.md", f"finetune-{name}/report.md"):
+            if (out / stage).is_file():
+                lines.append(f"- [{stage}]({stage})")
+    if (out / "finetune-none/report.md").is_file():
+        lines.append("- [finetune-none/report.md](finetune-none/report.md)")
+    lines += ["", "## Stage times (min)", "", "| stage | minutes |", "|---|---|"]
+    lines += [f"| {k} | {v / 60:.1f} |" for k, v in seconds.items()]
+    path = out / "report.md"
+    write_text_atomic(path, "\n".join(lines) + "\n")
+    return path
+
+
+def write_text_atomic(path: Path, text: str) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(text)
+    tmp.replace(path)
