@@ -26,13 +26,13 @@ policy:
   image_size: 64
   patch: 8
 pretrain:
-  steps: 1500
+  steps: 1000
   batch_size: 32
   lr: 3.0e-4
   eval_every: 250
   ckpt_every: 250
 finetune:
-  steps: 1500
+  steps: 1000
   batch_size: 32
   lr: 3.0e-4
   eval_every: 250

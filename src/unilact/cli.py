@@ -141,34 +141,25 @@ def cmd_finetune(args) -> int:
 def cmd_eval(args) -> int:
     from pathlib import Path
 
-    from unilact.eval.rollout import evaluate, write_eval_markdown
-    from unilact.policy import Policy
+    from unilact.eval.rollout import write_eval_markdown
+    from unilact.pipeline import evaluate_stage
 
     cfg = _load(args, {"eval.tasks": args.tasks, "eval.episodes": args.episodes, "eval.num_envs": args.num_envs})
-    ev = cfg.eval
-    policy = Policy.from_pretrained(args.policy, decode=ev.decode)
-    seen, camera, resolution = _dataset_protocol(policy.meta.get("dataset"), cfg)
-    result = evaluate(policy, ev.tasks, args.out, episodes=ev.episodes, seen_tasks=seen, max_steps=ev.max_steps,
-                      execute=ev.execute, seed=ev.seed, num_envs=ev.num_envs, videos_per_task=ev.videos_per_task,
-                      camera=camera, resolution=resolution, instructions=ev.instructions,
-                      progress=not args.quiet)  # fmt: skip
+    result = evaluate_stage(Path(args.policy), Path(args.out), cfg, progress=not args.quiet)
     print(write_eval_markdown(result))
     print(f"{Path(args.out) / 'eval.json'}: pc_success {result['pc_success']:.1f}")
     return 0
 
 
-def _dataset_protocol(dataset, cfg):
-    """Seen tasks, camera and resolution of the dataset a policy was trained on (else the config's)."""
-    from pathlib import Path
+def cmd_ablate(args) -> int:
+    from unilact.ablate import build_ablation
 
-    meta = Path(dataset or "") / "meta" / "unilact.json"
-    if dataset and meta.is_file():
-        info = json.loads(meta.read_text())
-        collect = info.get("collect", {})
-        return info.get("seen_tasks"), collect.get("camera", cfg.collect.camera), collect.get(
-            "resolution", cfg.collect.resolution
-        )
-    return cfg.collect.seen_tasks, cfg.collect.camera, cfg.collect.resolution
+    cfg = _load(args, {})
+    tables = [t.strip() for t in args.tables.split(",")]
+    build_ablation(args.out, cfg, seeds=args.seeds, tables=tables, dataset=args.dataset,
+                   progress=not args.quiet).run()  # fmt: skip
+    print(f"{args.out}: ablations done; report {args.out}/report.md")
+    return 0
 
 
 def cmd_eval_calvin(args) -> int:
@@ -358,6 +349,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     _add_config_args(p)
     p.set_defaults(func=cmd_pipeline)
+
+    p = sub.add_parser("ablate", help="the paper's comparison tables (latent modality, output modalities, single/multi)")
+    p.add_argument("--out", required=True, help="ablation directory (an interrupted run resumes)")
+    p.add_argument("--dataset", help="an existing dataset to use (default: collect one with the preset)")
+    p.add_argument("--seeds", type=int, default=1, help="policy seeds per variant (mean +- std)")
+    p.add_argument("--tables", default="modality,outputs,task", help="which tables: modality,outputs,task")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    _add_config_args(p)
+    p.set_defaults(func=cmd_ablate)
 
     p = sub.add_parser("info", help="model sizes (trainable / frozen parameters) of a preset, or of a trained policy")
     p.add_argument("--policy", help="a `pretrain` / `finetune` run directory: its sizes and the data it used")

@@ -64,9 +64,31 @@ class Pipeline:
         write_json_atomic(self.status_path, self.status)
 
 
-def build_pipeline(out: str | Path, cfg: Config, progress: bool = True) -> Pipeline:
+def dataset_protocol(dataset: str | Path | None, cfg: Config) -> tuple[list[str], str, int]:
+    """Seen tasks, camera and resolution of the dataset a policy was trained on (else the config's)."""
+    meta = Path(dataset or "") / "meta" / "unilact.json"
+    if dataset and meta.is_file():
+        info = json.loads(meta.read_text())
+        collect = info.get("collect", {})
+        return (info.get("seen_tasks", cfg.collect.seen_tasks), collect.get("camera", cfg.collect.camera),
+                collect.get("resolution", cfg.collect.resolution))  # fmt: skip
+    return cfg.collect.seen_tasks, cfg.collect.camera, cfg.collect.resolution
+
+
+def evaluate_stage(policy_dir: Path, out: Path, cfg: Config, progress: bool = True) -> dict:
+    """Closed-loop evaluation of a fine-tuned policy with `cfg.eval`, on its dataset's protocol."""
     from unilact.eval.rollout import evaluate
     from unilact.policy import Policy
+
+    ev = cfg.eval
+    policy = Policy.from_pretrained(policy_dir, decode=ev.decode)
+    seen, camera, resolution = dataset_protocol(policy.meta.get("dataset"), cfg)
+    return evaluate(policy, ev.tasks, out, episodes=ev.episodes, seen_tasks=seen, max_steps=ev.max_steps,
+                    execute=ev.execute, seed=ev.seed, num_envs=ev.num_envs, videos_per_task=ev.videos_per_task,
+                    camera=camera, resolution=resolution, instructions=ev.instructions, progress=progress)  # fmt: skip
+
+
+def build_pipeline(out: str | Path, cfg: Config, progress: bool = True) -> Pipeline:
     from unilact.sim.collect import collect
     from unilact.train.stage1 import ensure_labels, train_lam
     from unilact.train.stage2 import pretrain
@@ -77,11 +99,7 @@ def build_pipeline(out: str | Path, cfg: Config, progress: bool = True) -> Pipel
     ev = cfg.eval
 
     def run_eval(policy_dir: Path, name: str):
-        policy = Policy.from_pretrained(policy_dir, decode=ev.decode)
-        evaluate(policy, ev.tasks, out / name, episodes=ev.episodes, seen_tasks=cfg.collect.seen_tasks,
-                 max_steps=ev.max_steps, execute=ev.execute, seed=ev.seed, num_envs=ev.num_envs,
-                 videos_per_task=ev.videos_per_task, camera=cfg.collect.camera, resolution=cfg.collect.resolution,
-                 instructions=ev.instructions, progress=progress)  # fmt: skip
+        evaluate_stage(policy_dir, out / name, cfg, progress)
 
     p.add("collect", lambda: collect(cfg.collect, data, resume=True, progress=progress))
     variants = [("unilact", cfg.lam.mode)] + [(b, "rgb") for b in ev.baselines if b == "rgb"]
@@ -128,11 +146,11 @@ def write_pipeline_report(out: Path, cfg: Config) -> Path:
         if path.is_file():
             results[name] = json.loads(path.read_text())
     if results:
-        lines += ["## Success rates", "", "| policy | seen | unseen | overall |", "|---|---|---|---|"]
+        lines += ["## Success rates (%)", "", "| policy | seen | unseen | overall |", "|---|---|---|---|"]
         label = {"unilact": f"UniLACT ({cfg.lam.mode} latents)", "rgb": "RGB-only latents (Moto-style)",
                  "none": "no latent pretraining"}  # fmt: skip
         for name, r in results.items():
-            lines.append(f"| {label[name]} | {r['seen']:.3f} | {r['unseen']:.3f} | {r['overall']:.3f} |")
+            lines.append(f"| {label[name]} | {_pct(r['seen'])} | {_pct(r['unseen'])} | {_pct(r['overall'])} |")
         lines.append("")
         for name, r in results.items():
             lines += [f"### {label[name]}", "", write_eval_markdown(r), "",
@@ -148,6 +166,10 @@ def write_pipeline_report(out: Path, cfg: Config) -> Path:
     path = out / "report.md"
     write_text_atomic(path, "\n".join(lines) + "\n")
     return path
+
+
+def _pct(x: float | None) -> str:
+    return "–" if x is None else f"{100 * x:.1f}"
 
 
 def write_text_atomic(path: Path, text: str) -> None:

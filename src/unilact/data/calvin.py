@@ -39,6 +39,18 @@ _FRAME_NAME = re.compile(r"(.*?)(\d+)\.npz")
 _NPZ_ERRORS = (zipfile.BadZipFile, zlib.error, EOFError, ValueError, OSError, KeyError)
 
 
+
+def load_pickled_dict(path: Path, what: str) -> dict:
+    """CALVIN's annotation files: a dict pickled inside a .npy. Unpickling runs code: open only
+    datasets you trust."""
+    try:
+        table = np.load(path, allow_pickle=True).item()
+    except Exception as e:  # unpickling can raise almost anything
+        raise DatasetError(f"{path}: unreadable ({type(e).__name__}: {e})") from None
+    if not isinstance(table, dict):
+        raise DatasetError(f"{path}: expected {what}, got {type(table).__name__}")
+    return table
+
 class CalvinDataset(EpisodeSource):
     """Read access to one CALVIN split folder: the index eagerly, frames per episode.
 
@@ -125,12 +137,7 @@ class CalvinDataset(EpisodeSource):
         path = self.root / LANG_FILE
         if not path.exists():
             return []
-        try:
-            lang = np.load(path, allow_pickle=True).item()  # a pickle: open only datasets you trust
-        except Exception as e:  # unpickling can raise almost anything
-            raise DatasetError(f"{path}: unreadable ({type(e).__name__}: {e})") from None
-        if not isinstance(lang, dict):
-            raise DatasetError(f"{path}: expected a pickled dict, got {type(lang).__name__}")
+        lang = load_pickled_dict(path, "a pickled dict")
         fields = {}
         for name in ("language.ann", "language.task", "info.indx"):
             group, key = name.split(".")

@@ -48,6 +48,7 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
+from unilact.data.calvin import load_pickled_dict
 from unilact.errors import DatasetError, UnilactError
 
 log = logging.getLogger(__name__)
@@ -390,12 +391,7 @@ def load_instructions(dataset_dir: str | Path | None) -> dict[str, str]:
                              root / "lang_annotations/embeddings.npy") if p.is_file()), None)  # fmt: skip
     if path is None:
         return out
-    try:
-        table = np.load(path, allow_pickle=True).item()  # a pickle: open only datasets you trust
-    except Exception as e:  # unpickling can raise almost anything
-        raise DatasetError(f"{path}: unreadable ({type(e).__name__}: {e})") from None
-    if not isinstance(table, dict):
-        raise DatasetError(f"{path}: expected a pickled dict task -> {{emb, ann}}, got {type(table).__name__}")
+    table = load_pickled_dict(path, "a pickled dict task -> {emb, ann}")
     for task in TASKS:
         ann = table.get(task, {}).get("ann") if isinstance(table.get(task), dict) else None
         if ann is not None and len(ann):

@@ -138,10 +138,10 @@ def finetune(dataset: str | Path, out: str | Path, cfg: Config, init: str | Path
     if not any(cache.episodes[i]["has_actions"] for i in train_eps):
         raise UnilactError(f"{dataset}: the demo episodes carry no actions; nothing to fine-tune on")
     torch.manual_seed(cfg.finetune.seed)
-    if init_meta is not None:
-        targets = init_meta["targets"]
-    else:
-        targets = spec.resolve(cfg.policy.finetune_targets, "policy.finetune_targets") if spec else []
+    wanted = spec.resolve(cfg.policy.finetune_targets, "policy.finetune_targets") if spec else []
+    # heads: the --init run's, plus any fine-tuning target it was not pretrained on (fresh head)
+    targets = list(init_meta["targets"]) if init_meta is not None else []
+    targets += [t for t in wanted if t not in targets]
     model = UniLACT(cfg.policy, spec, cache.actions.shape[1], cfg.data.action_chunk,
                     targets or ([spec.primary] if spec else []))
     if init_meta is not None:

@@ -1,0 +1,185 @@
+"""`unilact ablate --out DIR`: the paper's comparison tables on one dataset, same seeds throughout.
+
+    (a) latent modality   none / rgb (Moto-style) / depth / rgb+depth / unified / unilarn
+    (b) output modalities pretrain U->{U,R,D} or U->U  x  finetune U->{U,R,D} or U->U
+    (c) latent targets    single-task vs multi-task pretraining
+
+One LAM per stage-1 mode is trained and shared by every variant that uses it; each variant is then
+pretrained, fine-tuned and evaluated once per policy seed (`--seeds`), so the tables report
+mean ± std over seeds. It runs on the Pipeline runner: every stage is skipped once done, so an
+interrupted ablation resumes. `report.md` holds the tables in the paper's layout (success rates
+instead of Avg. Len) and the per-task bars of RGB vs unified latents (the paper's task-wise figure).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from unilact.config import Config
+from unilact.pipeline import Pipeline, write_text_atomic
+
+TABLES = ("modality", "outputs", "task")
+
+
+@dataclass(frozen=True)
+class Variant:
+    name: str
+    table: str
+    lam_mode: str | None  # None: no latents at all
+    policy: dict = field(default_factory=dict)  # PolicyConfig fields changed for this variant
+    label: str = ""
+
+
+def variants(tables=TABLES) -> list[Variant]:
+    urd, u = ["u", "r", "d"], ["u"]
+    out = []
+    if "modality" in tables:
+        out += [Variant("none", "modality", None, label="none (no latent pretraining)"),
+                Variant("rgb", "modality", "rgb", label="RGB (Moto-style)"),
+                Variant("depth", "modality", "depth", label="depth"),
+                Variant("rgb+depth", "modality", "rgb+depth", label="RGB + depth (alternating)"),
+                Variant("unified", "modality", "unified", label="unified only"),
+                Variant("unilarn", "modality", "unilarn", label="unified + modality-specific (UniLARN)")]  # fmt: skip
+    if "outputs" in tables:
+        for pre in (urd, u):
+            for ft in (urd, u):
+                name = f"pre-{''.join(pre)}-ft-{''.join(ft)}"
+                label = f"pretrain U→{{{','.join(x.upper() for x in pre)}}}, finetune U→{{{','.join(x.upper() for x in ft)}}}"
+                out.append(Variant(name, "outputs", "unilarn", {"targets": pre, "finetune_targets": ft}, label))
+    if "task" in tables:
+        out += [Variant("single-task", "task", "unilarn", {"task": "single"}, "single-task"),
+                Variant("multi-task", "task", "unilarn", {"task": "multi"}, "multi-task")]  # fmt: skip
+    return out
+
+
+def build_ablation(out: str | Path, cfg: Config, seeds: int = 1, tables=TABLES, dataset: str | Path | None = None,
+                   progress: bool = True) -> Pipeline:  # fmt: skip
+    from unilact.errors import ConfigError
+    from unilact.pipeline import evaluate_stage
+    from unilact.sim.collect import collect
+    from unilact.train.stage1 import ensure_labels, train_lam
+    from unilact.train.stage2 import pretrain
+    from unilact.train.stage3 import finetune
+
+    bad = [t for t in tables if t not in TABLES]
+    if bad:
+        raise ConfigError(f"ablate --tables: {bad} not among {', '.join(TABLES)}")
+    out = Path(out)
+    data = Path(dataset) if dataset else out / "data"
+    p = Pipeline(out, cfg, progress)
+    if dataset is None:
+        p.add("collect", lambda: collect(cfg.collect, data, resume=True, progress=progress))
+    runs = variants(tables)
+    for mode in dict.fromkeys(v.lam_mode for v in runs if v.lam_mode):
+        lam_cfg = dataclasses.replace(cfg, lam=dataclasses.replace(cfg.lam, mode=mode))
+        lam = out / f"lam-{mode}"
+        p.add(f"train-lam-{mode}", lambda c=lam_cfg, r=lam: train_lam(data, r, c, progress=progress))
+        p.add(f"label-{mode}", lambda r=lam: ensure_labels(r, data, progress=progress))
+    done: dict[tuple, Path] = {}  # identical (LAM, policy settings, seed) runs are trained once
+    for v in runs:
+        for seed in range(seeds):
+            c = _variant_cfg(cfg, v, seed)
+            key = (v.lam_mode, json.dumps(dataclasses.asdict(c.policy), sort_keys=True), seed)
+            run = out / "runs" / f"{v.name}-s{seed}"
+            if key in done:
+                _alias(p, run, done[key], v, seed)
+                continue
+            done[key] = run
+            lam = out / f"lam-{v.lam_mode}" if v.lam_mode else None
+            if lam is not None:
+                p.add(f"pretrain-{v.name}-s{seed}",
+                      lambda c=c, r=run, lam=lam: pretrain(lam, data, r / "pretrain", c, progress=progress))  # fmt: skip
+            p.add(f"finetune-{v.name}-s{seed}",
+                  lambda c=c, r=run, lam=lam: finetune(data, r / "finetune", c, init=(r / "pretrain") if lam else None,
+                                                       progress=progress))  # fmt: skip
+            p.add(f"eval-{v.name}-s{seed}", lambda c=c, r=run: evaluate_stage(r / "finetune", r / "eval", c, progress))
+    p.add("report", lambda: write_ablation_report(out, cfg, runs, seeds))
+    return p
+
+
+def _variant_cfg(cfg: Config, v: Variant, seed: int) -> Config:
+    policy = dataclasses.replace(cfg.policy, **v.policy)
+    return dataclasses.replace(cfg, policy=policy, pretrain=dataclasses.replace(cfg.pretrain, seed=seed),
+                               finetune=dataclasses.replace(cfg.finetune, seed=seed))  # fmt: skip
+
+
+def _alias(p: Pipeline, run: Path, same: Path, v: Variant, seed: int) -> None:
+    """A variant identical to one already scheduled (e.g. unilarn = single-task) reuses its results."""
+
+    def link():
+        run.parent.mkdir(parents=True, exist_ok=True)
+        if not run.exists():
+            run.symlink_to(same.resolve(), target_is_directory=True)
+
+    p.add(f"same-{v.name}-s{seed}", link)
+
+
+def _rates(out: Path, v: Variant, seeds: int) -> dict | None:
+    results = []
+    for s in range(seeds):
+        path = out / "runs" / f"{v.name}-s{s}" / "eval" / "eval.json"
+        if path.is_file():
+            results.append(json.loads(path.read_text()))
+    if not results:
+        return None
+    return {k: [r[k] for r in results if r.get(k) is not None] for k in ("seen", "unseen", "overall")} | {
+        "n": len(results), "results": results}  # fmt: skip
+
+
+def _fmt(values: list[float]) -> str:
+    if not values:
+        return "–"
+    if len(values) == 1:
+        return f"{100 * values[0]:.1f}"
+    return f"{100 * np.mean(values):.1f} ± {100 * np.std(values):.1f}"
+
+
+def write_ablation_report(out: Path, cfg: Config, runs: list[Variant], seeds: int) -> Path:
+    titles = {"modality": "(a) Latent modality of pretraining", "outputs": "(b) Output modalities",
+              "task": "(c) Single- vs multi-task latent targets"}  # fmt: skip
+    lines = ["# Ablations", "",
+             f"Success rate in % on Meta-World ({', '.join(cfg.eval.tasks)}), {cfg.eval.episodes} evaluation episodes per "
+             f"task on unseen layouts, mean ± std over {seeds} policy seed(s) (one LAM per mode). Seen tasks have demos; "
+             "unseen tasks only action-free video.", ""]  # fmt: skip
+    for table in dict.fromkeys(v.table for v in runs):
+        lines += [f"## {titles[table]}", "", "| variant | seen | unseen | overall | seeds |", "|---|---|---|---|---|"]
+        for v in (v for v in runs if v.table == table):
+            r = _rates(out, v, seeds)
+            row = [_fmt(r["seen"]), _fmt(r["unseen"]), _fmt(r["overall"]), str(r["n"])] if r else ["–"] * 3 + ["0"]
+            lines.append(f"| {v.label} | " + " | ".join(row) + " |")
+        lines.append("")
+    by_name = {v.name: v for v in runs}
+    if "rgb" in by_name and "unilarn" in by_name:
+        rgb, uni = _rates(out, by_name["rgb"], seeds), _rates(out, by_name["unilarn"], seeds)
+        if rgb and uni:
+            _plot_taskwise(rgb["results"], uni["results"], out / "taskwise.png")
+            lines += ["## Per task: RGB vs unified latents", "", "![task-wise](taskwise.png)", ""]
+    path = out / "report.md"
+    write_text_atomic(path, "\n".join(lines) + "\n")
+    return path
+
+
+def _plot_taskwise(rgb: list[dict], uni: list[dict], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    tasks = list(rgb[0]["tasks"])
+    mean = {name: [np.mean([r["tasks"][t]["rate"] for r in rs]) for t in tasks] for name, rs in
+            (("RGB latents (Moto-style)", rgb), ("unified latents (UniLACT)", uni))}  # fmt: skip
+    x = np.arange(len(tasks))
+    fig, ax = plt.subplots(figsize=(max(6, len(tasks) * 0.9), 3.2))
+    for i, (name, vals) in enumerate(mean.items()):
+        ax.bar(x + (i - 0.5) * 0.4, np.asarray(vals) * 100, 0.4, label=name)
+    ax.set_xticks(x, [t.removesuffix("-v3") for t in tasks], rotation=30, ha="right", fontsize=8)
+    ax.set_ylabel("success %")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)

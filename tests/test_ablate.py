@@ -1,0 +1,42 @@
+"""`unilact ablate`: the variants of the paper's three tables, shared LAMs, deduplicated runs, report."""
+
+import json
+
+import pytest
+
+from unilact.ablate import build_ablation, variants, write_ablation_report
+from unilact.config import load_config
+from unilact.errors import ConfigError
+
+
+def test_tables_hold_the_papers_rows():
+    names = {t: [v.name for v in variants((t,))] for t in ("modality", "outputs", "task")}
+    assert names["modality"] == ["none", "rgb", "depth", "rgb+depth", "unified", "unilarn"]
+    assert names["outputs"] == ["pre-urd-ft-urd", "pre-urd-ft-u", "pre-u-ft-urd", "pre-u-ft-u"]
+    assert names["task"] == ["single-task", "multi-task"]
+
+
+def test_one_lam_per_mode_and_identical_variants_trained_once(tmp_path):
+    stages = [n for n, _ in build_ablation(tmp_path, load_config("smoke"), seeds=2, dataset=tmp_path / "d",
+                                           progress=False).stages]  # fmt: skip
+    assert [n for n in stages if n.startswith("train-lam-")] == [
+        "train-lam-rgb", "train-lam-depth", "train-lam-rgb+depth", "train-lam-unified", "train-lam-unilarn"]  # fmt: skip
+    # unilarn (defaults) == pretrain U->{U,R,D} + finetune U->U == single-task: one run per seed, two aliases
+    assert "finetune-unilarn-s1" in stages and "same-pre-urd-ft-u-s1" in stages and "same-single-task-s0" in stages
+    assert "finetune-pre-urd-ft-u-s0" not in stages
+    assert "pretrain-none-s0" not in stages and "finetune-none-s0" in stages  # no latents: no stage 2
+    with pytest.raises(ConfigError, match="not among"):
+        build_ablation(tmp_path, load_config("smoke"), tables=["modality", "speed"], progress=False)
+
+
+def test_report_averages_seeds(tmp_path):
+    for name, seed, seen in (("rgb", 0, 0.2), ("rgb", 1, 0.4), ("unilarn", 0, 0.6)):
+        d = tmp_path / "runs" / f"{name}-s{seed}" / "eval"
+        d.mkdir(parents=True)
+        tasks = {"reach-v3": {"rate": seen, "seen": True}, "drawer-close-v3": {"rate": 0.0, "seen": False}}
+        (d / "eval.json").write_text(json.dumps({"seen": seen, "unseen": 0.0, "overall": seen / 2, "tasks": tasks}))
+    text = write_ablation_report(tmp_path, load_config("smoke"), variants(("modality",)), seeds=2).read_text()
+    assert "| RGB (Moto-style) | 30.0 ± 10.0 | 0.0 ± 0.0 | 15.0 ± 5.0 | 2 |" in text
+    assert "| unified + modality-specific (UniLARN) | 60.0 | 0.0 | 30.0 | 1 |" in text
+    assert "| depth | – | – | – | 0 |" in text
+    assert (tmp_path / "taskwise.png").is_file()
