@@ -299,3 +299,20 @@ def _ddp_pretrain(rank, world, port, dataset, lam, text_dir, out):
     torch.save(captured["model"].trainable_state_dict(), Path(out) / f"state.rank{rank}.pt")
     torch.distributed.barrier()
     torch.distributed.destroy_process_group()
+
+
+def test_multi_task_pretraining_scores_every_target_each_step(data_and_lam, text_dir, tmp_path):
+    dataset, lam = data_and_lam
+    run = pretrain(lam, dataset, tmp_path / "multi", stage_cfg(text_dir, steps=2, task="multi"), progress=False)
+    first = json.loads((run / "metrics.jsonl").read_text().splitlines()[0])
+    assert {"train/ce_u", "train/ce_r", "train/ce_d"} <= set(first)  # one step, three heads
+
+
+def test_rgb_only_lam_pretrains_on_its_own_codes(data_and_lam, text_dir, tmp_path):
+    dataset, _ = data_and_lam
+    lam = train_lam(dataset, tmp_path / "lam-rgb", tiny_cfg(mode="rgb", steps=2), progress=False)
+    run = pretrain(lam, dataset, tmp_path / "pre", stage_cfg(text_dir, steps=2), progress=False)
+    meta = json.loads((run / "config.json").read_text())
+    assert meta["targets"] == ["r"] and meta["latent"]["mode"] == "rgb"
+    model, _ = load_policy(run)
+    assert list(model.code_embed) == ["rgb"]  # inputs are the RGB codes themselves (Moto)

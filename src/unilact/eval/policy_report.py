@@ -68,7 +68,8 @@ def _plot(trains: list[dict], evals: list[dict], path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, 3, figsize=(12, 3))
+    has_actions = any(k.startswith("eval/l1_arm_") for r in evals for k in r)
+    fig, axes = plt.subplots(1, 3 if has_actions else 2, figsize=(12 if has_actions else 8, 3))
     for key in sorted({k for r in trains for k in r if k.startswith(("train/ce_", "train/l1_", "train/bce_"))}):
         pts = [(r["step"], r[key]) for r in trains if key in r]
         axes[0].plot(*zip(*pts, strict=True), label=key.removeprefix("train/"), lw=0.8)
@@ -80,11 +81,11 @@ def _plot(trains: list[dict], evals: list[dict], path: Path) -> None:
     axes[1].set_title("held-out latent top-1", fontsize=9)
     if any(k.startswith("eval/acc_") for r in evals for k in r):
         axes[1].legend(fontsize=7)
-    for key in sorted({k for r in evals for k in r if k.startswith("eval/l1_arm_")}):
-        pts = [(r["step"], r[key]) for r in evals if key in r]
-        axes[2].plot(*zip(*pts, strict=True), marker="o", label=key.removeprefix("eval/l1_arm_"))
-    axes[2].set_title("held-out arm L1", fontsize=9)
-    if any(k.startswith("eval/l1_arm_") for r in evals for k in r):
+    if has_actions:
+        for key in sorted({k for r in evals for k in r if k.startswith("eval/l1_arm_")}):
+            pts = [(r["step"], r[key]) for r in evals if key in r]
+            axes[2].plot(*zip(*pts, strict=True), marker="o", label=key.removeprefix("eval/l1_arm_"))
+        axes[2].set_title("held-out arm L1 (dataset units)", fontsize=9)
         axes[2].legend(fontsize=7)
     for ax in axes:
         ax.set_xlabel("step")

@@ -18,7 +18,7 @@ from unilact.data.cache import FrameCache, default_cache_dir
 from unilact.data.lerobot import atomic_path, write_json_atomic
 from unilact.data.windows import PolicyWindows, split_episodes
 from unilact.errors import ConfigError, UnilactError
-from unilact.models.policy import MULTI, TARGET_CODE, LatentSpec, UniLACT
+from unilact.models.policy import LATENT_INPUTS, MULTI, TARGET_CODE, LatentSpec, UniLACT
 from unilact.train.loop import collate, is_main, prepare_run_dir, setup_distributed, to_device, train
 
 log = logging.getLogger(__name__)
@@ -167,7 +167,7 @@ def pretrain(lam_run: str | Path, dataset: str | Path, out: str | Path, cfg: Con
     cache, label_set = labelled_cache(lam_run, dataset, progress)
     spec = LatentSpec.from_label_set(cache.label_set(label_set))
     targets = spec.resolve(cfg.policy.targets, "policy.targets")
-    if cfg.policy.task == MULTI and len({core_input(spec, t) for t in targets}) > 1:
+    if cfg.policy.task == MULTI and len({LATENT_INPUTS[spec.mode][t] for t in targets}) > 1:
         raise ConfigError(f"policy.task='multi' needs one input code for all targets; a {spec.mode!r} LAM has several")
     log.info("stage 2: %s LAM, targets %s (%s-task)", spec.mode, targets, cfg.policy.task)
     labels = label_names(spec, label_set)
@@ -194,8 +194,3 @@ def pretrain(lam_run: str | Path, dataset: str | Path, out: str | Path, cfg: Con
         write_policy_report(out, "Stage 2: latent pretraining", {**meta, "step": cfg.pretrain.steps}, base)
     return out
 
-
-def core_input(spec: LatentSpec, target: str) -> str:
-    from unilact.models.policy import LATENT_INPUTS
-
-    return LATENT_INPUTS[spec.mode][target]
