@@ -174,6 +174,18 @@ def cmd_eval_calvin(args) -> int:
     return 0
 
 
+def cmd_serve(args) -> int:
+    from unilact.policy import Policy
+    from unilact.serve.server import serve
+
+    policy = Policy.from_pretrained(args.policy, device=args.device)
+    print(f"serving {args.policy} on ws://{args.host}:{args.port} (GET /healthz; "
+          f"{'API key required' if args.api_key else 'no API key'}); Ctrl-C stops", flush=True)  # fmt: skip
+    serve(policy, host=args.host, port=args.port, api_key=args.api_key, image_key=args.image_key,
+          prompt_key=args.prompt_key, max_message_bytes=args.max_message_mb << 20, max_batch=args.max_batch)  # fmt: skip
+    return 0
+
+
 def cmd_pipeline(args) -> int:
     from unilact.pipeline import build_pipeline
 
@@ -343,6 +355,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--execute", type=int, help="actions executed per policy call (default: the whole chunk)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_eval_calvin)
+
+    p = sub.add_parser("serve", help="serve a trained policy over a websocket (openpi's protocol) for a real robot")
+    p.add_argument("--policy", required=True, help="a `unilact finetune` run directory")
+    p.add_argument("--host", default="0.0.0.0")
+    p.add_argument("--port", type=int, default=8000)
+    p.add_argument("--api-key", help="require `Authorization: Api-Key KEY` from clients")
+    p.add_argument("--image-key", default="observation/image", help="observation key of the RGB frame (H, W, 3) uint8")
+    p.add_argument("--prompt-key", default="prompt", help="observation key of the instruction")
+    p.add_argument("--device", default="cpu", help="cpu or cuda")
+    p.add_argument("--max-message-mb", type=int, default=16, help="larger requests are refused (that client only)")
+    p.add_argument("--max-batch", type=int, default=1,
+                   help="serve up to this many waiting requests in one batched act (1 = bit-identical to act)")
+    p.set_defaults(func=cmd_serve)
 
     p = sub.add_parser("pipeline", help="every stage on Meta-World: collect ... eval -> report.md (resumable)")
     p.add_argument("--out", required=True, help="pipeline directory (an interrupted run resumes)")

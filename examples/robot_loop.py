@@ -1,0 +1,117 @@
+"""A robot control loop driving a served policy, with the Meta-World env standing in for the robot.
+
+Every control step grabs a camera frame and executes one action; the chunk broker asks the policy
+server for a new action chunk only when the current one is used up. Episodes use the evaluation
+layout seeds and instructions of `unilact eval`, so the success rate is comparable with it.
+
+    unilact serve --policy runs/finetune --port 8000 &                  # on the GPU box
+    python examples/robot_loop.py --host gpu-box --port 8000 --task reach-v3 --episodes 10
+
+    python examples/robot_loop.py --policy runs/finetune --compare      # loopback server + in-process eval
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import tempfile
+import warnings
+
+import numpy as np
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+warnings.filterwarnings("ignore", message="Constant", category=UserWarning)  # the Meta-World experts' gains
+
+
+def run_episode(broker, env, seed: int, instruction: str, max_steps: int, image_key: str = "observation/image",
+                prompt_key: str = "prompt") -> tuple[bool, int]:  # fmt: skip
+    """One episode on `env` from layout `seed` -> (success, steps executed)."""
+    broker.reset()
+    env.reset(seed)
+    for step in range(1, max_steps + 1):
+        rgb = env.render()[0]  # the camera frame of this control step
+        action = np.clip(broker.action({image_key: rgb, prompt_key: instruction}), -1.0, 1.0)
+        _, success = env.step(action)
+        if success:
+            return True, step
+    return False, max_steps
+
+
+def run(client, task: str, episodes: int, max_steps: int = 250, seed: int = 0, camera: str = "workspace",
+        resolution: int = 128, actions_per_query: int | None = None, instructions: str = "train",
+        env_cls=None) -> list[dict]:  # fmt: skip
+    """`episodes` episodes of `task` through `client` -> [{"episode", "seed", "success", "steps"}, ...]."""
+    from unilact.eval.rollout import episode_instruction, eval_seed
+    from unilact.serve.client import ActionChunkBroker
+    from unilact.sim.metaworld import TaskEnv
+
+    broker = ActionChunkBroker(client, actions_per_query)
+    image_key = client.metadata.get("image_key", "observation/image")
+    prompt_key = client.metadata.get("prompt_key", "prompt")
+    env = (env_cls or TaskEnv)(task, camera, resolution)
+    results = []
+    try:
+        for i in range(episodes):
+            s = eval_seed(seed, task, i)
+            ok, steps = run_episode(broker, env, s, episode_instruction(task, instructions, i), max_steps, image_key,
+                                    prompt_key)  # fmt: skip
+            results.append({"episode": i, "seed": s, "success": ok, "steps": steps})
+    finally:
+        env.close()
+    return results
+
+
+def main(argv: list[str] | None = None) -> None:
+    head, _, usage = __doc__.partition("\n\n")
+    p = argparse.ArgumentParser(description=head, formatter_class=argparse.RawDescriptionHelpFormatter, epilog=usage)
+    p.add_argument("--host", default="127.0.0.1")
+    p.add_argument("--port", type=int, default=8000)
+    p.add_argument("--api-key", default=None)
+    p.add_argument("--policy", default=None, help="a trained policy directory: serve it on a loopback port first")
+    p.add_argument("--task", default="reach-v3")
+    p.add_argument("--episodes", type=int, default=5)
+    p.add_argument("--max-steps", type=int, default=250)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--resolution", type=int, default=128, help="camera frame size (the server resizes)")
+    p.add_argument("--actions-per-query", type=int, default=None, help="actions executed per chunk (default: all)")
+    p.add_argument("--compare", action="store_true", help="with --policy: also run in-process `evaluate`")
+    args = p.parse_args(argv)
+
+    from unilact.serve.client import PolicyClient
+
+    server = policy = None
+    if args.policy:
+        from unilact.policy import Policy
+        from unilact.serve.server import PolicyServer
+
+        policy = Policy.from_pretrained(args.policy)
+        server = PolicyServer(policy, "127.0.0.1", 0, api_key=args.api_key)
+        args.host, args.port = "127.0.0.1", server.start()
+    try:
+        with PolicyClient(args.host, args.port, args.api_key, wait_s=30.0) as client:
+            print(f"connected to ws://{args.host}:{args.port}: {client.metadata}")
+            results = run(client, args.task, args.episodes, args.max_steps, args.seed,
+                          resolution=args.resolution, actions_per_query=args.actions_per_query)  # fmt: skip
+        for r in results:
+            print(f"episode {r['episode']} (seed {r['seed']}): {'success' if r['success'] else 'failure'} "
+                  f"after {r['steps']} steps")  # fmt: skip
+        print(f"remote robot loop: {sum(r['success'] for r in results)}/{len(results)} successes on {args.task}")
+        if args.compare and policy is not None:
+            from unilact.eval.rollout import evaluate
+
+            with tempfile.TemporaryDirectory() as out:
+                res = evaluate(policy, [args.task], out, args.episodes, max_steps=args.max_steps, seed=args.seed,
+                               execute=args.actions_per_query, videos_per_task=0, resolution=args.resolution,
+                               progress=False)  # fmt: skip
+            task = res["tasks"][args.task]
+            same = [(e["success"], e["steps"]) for e in task["per_episode"]] == [
+                (r["success"], r["steps"]) for r in results]  # fmt: skip
+            print(f"in-process evaluate:  {task['successes']}/{task['episodes']} successes "
+                  f"(per-episode success and steps identical: {same})")  # fmt: skip
+    finally:
+        if server is not None:
+            server.stop()
+
+
+if __name__ == "__main__":
+    main()
