@@ -208,6 +208,13 @@ class MetricsLog:
             self.writer.close()
 
 
+def _finite_everywhere(loss: torch.Tensor, world: int) -> bool:
+    bad = (~torch.isfinite(loss.detach())).float().reshape(1)
+    if world > 1:
+        dist.all_reduce(bad)
+    return bad.item() == 0
+
+
 def train(
     model: nn.Module,
     dataset,
@@ -231,7 +238,7 @@ def train(
         raise UnilactError(
             f"train.batch_size={cfg.batch_size} is not divisible by world size {world} x grad_accum {cfg.grad_accum}"
         )
-    torch.manual_seed(cfg.seed)
+    torch.manual_seed(cfg.seed + rank)  # the model is built already; dropout / sampling differ per rank
     model.to(device)
     optimizer = configure_optimizer(model, cfg, device)
     ckpt = run_dir / "checkpoints" / "last.pt"
@@ -257,7 +264,7 @@ def train(
             batch = to_device(collate([dataset[int(i)] for i in idx]), device)
             with autocast:
                 loss, logs = step_loss(train_model, batch, step)
-            if not torch.isfinite(loss):
+            if not _finite_everywhere(loss, world):  # every rank stops, not only the one that saw it
                 raise NonFiniteLoss(
                     f"{run_dir}: loss is {loss.item()} at step {step}, micro-batch {micro} (samples {idx[:8].tolist()}...)"
                 )

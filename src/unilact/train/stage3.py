@@ -58,15 +58,18 @@ def split_actions(model: UniLACT, actions: torch.Tensor) -> tuple[torch.Tensor, 
 
 
 def action_loss(model, out: dict, batch: dict) -> tuple[torch.Tensor, dict]:
-    """Masked L1 on the normalised arm deltas and BCE on the gripper."""
+    """Masked L1 on the normalised arm deltas and BCE on the gripper.
+
+    Both are averaged over every action slot of the batch (B x k), padded ones counting as zero, not
+    over the valid ones: a fixed denominator keeps the DDP average of per-rank losses (and the sum
+    over accumulated micro-batches) equal to the loss of one process over the global batch."""
     m, cfg = core(model), core(model).cfg
     arm_y, grip_y = split_actions(m, batch["actions"])
     mask = batch["action_mask"].float()  # (B, k)
-    denom = mask.sum().clamp(min=1.0)
-    l1 = ((out["arm"] - arm_y).abs().mean(-1) * mask).sum() / denom
+    l1 = ((out["arm"] - arm_y).abs().mean(-1) * mask).mean()
     loss, logs = cfg.arm_weight * l1, {"l1_arm": l1.item()}
     if grip_y is not None:
-        bce = (F.binary_cross_entropy_with_logits(out["gripper"], grip_y, reduction="none") * mask).sum() / denom
+        bce = (F.binary_cross_entropy_with_logits(out["gripper"], grip_y, reduction="none") * mask).mean()
         loss = loss + cfg.gripper_weight * bce
         logs["bce_gripper"] = bce.item()
     return loss, logs
