@@ -232,3 +232,14 @@ def test_info_paper_preset(capsys):
     assert main(["info", "--preset", "paper"]) == 0
     out = capsys.readouterr().out
     assert "stage 1 UniLARN (unilarn, encoder mae): 230.40 M trainable, 303.30 M frozen" in out
+
+
+@pytest.mark.parametrize("mode, weight", [("rgb", 0.003), ("rgb+depth", 0.003), ("depth", 0.0), ("unified", 0.0),
+                                           ("unilarn", 0.0)])  # fmt: skip
+def test_codebook_diversity_is_on_where_rgb_alone_feeds_a_codebook(mode, weight):
+    from unilact.models.unilarn import diversity_weight
+
+    assert diversity_weight(LAMConfig(mode=mode)) == weight
+    assert diversity_weight(LAMConfig(mode=mode, vq_diversity=0.01)) == 0.01  # an explicit value wins
+    books = [m for m in UniLARN(LAMConfig(mode=mode, **TINY)).modules() if type(m).__name__ == "VectorQuantize"]
+    assert all(b.codebook_diversity_loss_weight == weight for b in books)

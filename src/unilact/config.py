@@ -199,7 +199,8 @@ class LAMConfig:
             restarted from current encoder outputs, all run long (synchronised across ranks);
         vq_cosine: cosine-similarity lookup; vq_lookup_dim: look codes up in a projected space of
             this many dims (0 = code_dim; the low-dim lookup of ViT-VQGAN); vq_diversity: weight of
-            vector-quantize-pytorch's codebook-diversity (batch entropy) loss; commitment:
+            vector-quantize-pytorch's codebook-diversity (batch entropy) loss; None = by mode: 0.003
+            where RGB alone feeds a codebook (`rgb`, `rgb+depth`), else 0 (docs/stage1.md); commitment:
             commitment-loss weight.
     """
 
@@ -228,7 +229,7 @@ class LAMConfig:
     vq_dead_code_ratio: float = 0.2
     vq_cosine: bool = False
     vq_lookup_dim: int = 0
-    vq_diversity: float = 0.003
+    vq_diversity: float | None = None
     commitment: float = 0.25
 
     def __post_init__(self):

@@ -84,12 +84,24 @@ def resize(x: torch.Tensor, size: int) -> torch.Tensor:
     return F.interpolate(x, size=(size, size), mode="bilinear", align_corners=False)
 
 
+RGB_ONLY_DIVERSITY = 0.003  # measured in docs/stage1.md
+
+
+def diversity_weight(cfg) -> float:
+    """lam.vq_diversity, or by mode when unset: on where RGB alone feeds a codebook (`rgb`,
+    `rgb+depth`), whose usage collapsed without it; off for `depth`, `unified`, `unilarn`, which
+    kept >= 50% usage without it (and `unilarn` lost usage with it)."""
+    if cfg.vq_diversity is not None:
+        return cfg.vq_diversity
+    return RGB_ONLY_DIVERSITY if cfg.mode in ("rgb", "rgb+depth") else 0.0
+
+
 def _vq(cfg, codebook_size: int, distributed: bool) -> VectorQuantize:
     return VectorQuantize(
         dim=cfg.code_dim,
         codebook_size=codebook_size,
         codebook_dim=cfg.vq_lookup_dim or None,
-        codebook_diversity_loss_weight=cfg.vq_diversity,
+        codebook_diversity_loss_weight=diversity_weight(cfg),
         decay=cfg.vq_decay,
         ema_update=cfg.vq_ema,
         learnable_codebook=not cfg.vq_ema,
