@@ -128,9 +128,13 @@ def test_interrupted_collection_is_resumable(tmp_path, sig, dataset):
         "collect.action_noise_std=0.05",
     ]
     proc = _cli(*args)
+    # Interrupt once the run has started (its partial marker exists) but long before it can finish
+    # (workers are still starting): waiting for a staged episode raced the whole run on a busy machine.
     deadline = time.time() + 120
-    while not list((out / ".staging").glob("episode_*.json")) and time.time() < deadline:
-        time.sleep(0.05)
+    while not (out / PARTIAL_MARKER).exists() and time.time() < deadline:
+        time.sleep(0.02)
+    time.sleep(0.3)
+    assert proc.poll() is None, "the collection ended before it could be interrupted"
     proc.send_signal(sig)
     _, err = proc.communicate(timeout=60)
     if sig == signal.SIGINT:
