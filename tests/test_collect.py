@@ -1,5 +1,6 @@
 """`unilact collect` for real, at tiny size: round trip, roles, workers, kill -9 and resume."""
 
+import shutil
 import signal
 import subprocess
 import sys
@@ -127,16 +128,16 @@ def test_interrupted_collection_is_resumable(tmp_path, sig, dataset):
         "collect.seen_tasks=[reach-v3]",
         "collect.action_noise_std=0.05",
     ]
-    proc = _cli(*args)
-    # Interrupt once the run has started (its partial marker exists) but long before it can finish
-    # (workers are still starting): waiting for a staged episode raced the whole run on a busy machine.
-    deadline = time.time() + 120
-    while not (out / PARTIAL_MARKER).exists() and time.time() < deadline:
-        time.sleep(0.02)
-    time.sleep(0.3)
-    assert proc.poll() is None, "the collection ended before it could be interrupted"
-    proc.send_signal(sig)
-    _, err = proc.communicate(timeout=60)
+    for _ in range(3):  # on a loaded machine a run can outpace the signal: retry from scratch
+        shutil.rmtree(out, ignore_errors=True)
+        proc = _cli(*args)
+        deadline = time.time() + 120
+        while not list((out / ".staging").glob("episode_*.json")) and time.time() < deadline:
+            time.sleep(0.02)
+        proc.send_signal(sig)
+        _, err = proc.communicate(timeout=60)
+        if proc.returncode != 0:
+            break
     if sig == signal.SIGINT:
         assert proc.returncode == 130 and "resumable" in err
     else:
