@@ -1,6 +1,5 @@
 """`unilact collect` for real, at tiny size: round trip, roles, workers, kill -9 and resume."""
 
-import shutil
 import signal
 import subprocess
 import sys
@@ -104,10 +103,17 @@ def test_two_workers_give_the_same_dataset(dataset, tmp_path):
         np.testing.assert_array_equal(ea.actions, eb.actions)
 
 
+def _default_sigint() -> None:
+    # A child inherits an *ignored* SIGINT, and Python then leaves it ignored: if anything earlier in
+    # the test session set SIG_IGN, Ctrl-C would never reach the CLI. Give the child the default.
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def _cli(*args, **kw):
     return subprocess.Popen(
-        [sys.executable, "-m", "unilact.cli", *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **kw
-    )
+        [sys.executable, "-m", "unilact.cli", *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        preexec_fn=_default_sigint, **kw,
+    )  # fmt: skip
 
 
 @pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGINT])
@@ -128,16 +134,12 @@ def test_interrupted_collection_is_resumable(tmp_path, sig, dataset):
         "collect.seen_tasks=[reach-v3]",
         "collect.action_noise_std=0.05",
     ]
-    for _ in range(3):  # on a loaded machine a run can outpace the signal: retry from scratch
-        shutil.rmtree(out, ignore_errors=True)
-        proc = _cli(*args)
-        deadline = time.time() + 120
-        while not list((out / ".staging").glob("episode_*.json")) and time.time() < deadline:
-            time.sleep(0.02)
-        proc.send_signal(sig)
-        _, err = proc.communicate(timeout=60)
-        if proc.returncode != 0:
-            break
+    proc = _cli(*args)
+    deadline = time.time() + 120
+    while not list((out / ".staging").glob("episode_*.json")) and time.time() < deadline:
+        time.sleep(0.02)
+    proc.send_signal(sig)
+    _, err = proc.communicate(timeout=60)
     if sig == signal.SIGINT:
         assert proc.returncode == 130 and "resumable" in err
     else:
