@@ -21,8 +21,7 @@ import torch
 
 from unilact.config import load_config
 from unilact.models.blocks import count_parameters
-from unilact.models.policy import LatentSpec, UniLACT
-from unilact.models.text import TextEncoder
+from unilact.models.policy import UniLACT, policy_for_preset
 
 PAPER_TRAINABLE_M = 89.8
 INSTRUCTION = "open the drawer"
@@ -30,12 +29,9 @@ INSTRUCTION = "open the drawer"
 
 def build(preset: str) -> UniLACT:
     cfg = load_config(preset)
-    lam = cfg.lam
-    spec = LatentSpec("unilarn", lam.queries, {"rgb": lam.codebook_size, "depth": lam.codebook_size,
-                                               "unified": lam.unified_codebook_size})  # fmt: skip
     torch.manual_seed(0)
-    text = TextEncoder.from_config(cfg.policy, unloaded_ok=True)
-    model = UniLACT(cfg.policy, spec, 4, cfg.data.action_chunk, ["u", "r", "d"], text=text, unloaded_ok=True).eval()
+    model = policy_for_preset(cfg).eval()
+    text = model.text
     n_text = min(12, cfg.policy.text_tokens)  # a typical instruction's token count
     text._memo[INSTRUCTION] = torch.randn(n_text, text.out_dim)
     return model

@@ -31,8 +31,7 @@ from torch.profiler import profile as torch_profile
 from torch.utils.flop_counter import FlopCounterMode, sdpa_backward_flop_count, sdpa_flop_count
 
 from unilact.config import DEFAULT_SEEN_TASKS, TrainConfig, load_config
-from unilact.models.policy import LatentSpec, UniLACT
-from unilact.models.text import TextEncoder
+from unilact.models.policy import UniLACT, policy_for_preset
 from unilact.models.unilarn import UniLARN
 from unilact.sim.instructions import training_instructions
 from unilact.train.loop import configure_optimizer
@@ -68,13 +67,8 @@ def stage1(preset: str, b: int) -> Stage:
 
 def policy(preset: str) -> UniLACT:
     """The GPT policy of `preset` (random weights, the preset's frozen text encoder), train mode."""
-    cfg = load_config(preset)
-    lam = cfg.lam
-    spec = LatentSpec("unilarn", lam.queries, {"rgb": lam.codebook_size, "depth": lam.codebook_size,
-                                               "unified": lam.unified_codebook_size})  # fmt: skip
     torch.manual_seed(0)
-    text = TextEncoder.from_config(cfg.policy, unloaded_ok=True)
-    return UniLACT(cfg.policy, spec, 4, cfg.data.action_chunk, list(TARGETS), text=text, unloaded_ok=True).train()
+    return policy_for_preset(load_config(preset)).train()
 
 
 def policy_batch(model: UniLACT, b: int) -> dict:

@@ -270,3 +270,14 @@ class UniLACT(nn.Module):
         """State without the frozen text / image encoders (reloaded from their own directories)."""
         skip = [f"{name}." for name, m in self.named_modules() if getattr(m, "frozen", False)]
         return {k: v for k, v in self.state_dict().items() if not any(k.startswith(s) for s in skip)}
+
+
+def policy_for_preset(cfg, action_dim: int = 4, unloaded_ok: bool = True) -> UniLACT:
+    """The GPT of a preset with random weights over a `unilarn` LAM's code sizes (benchmarks, sizes):
+    frozen parts with random weights when their checkpoint directories are not set."""
+    lam = cfg.lam
+    spec = LatentSpec("unilarn", lam.queries, {"rgb": lam.codebook_size, "depth": lam.codebook_size,
+                                               "unified": lam.unified_codebook_size})  # fmt: skip
+    text = TextEncoder.from_config(cfg.policy, unloaded_ok=unloaded_ok)
+    return UniLACT(cfg.policy, spec, action_dim, cfg.data.action_chunk, list(TARGET_CODE), text=text,
+                   unloaded_ok=unloaded_ok)  # fmt: skip
