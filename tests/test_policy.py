@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from fixtures.tiny_models import save_tiny_text_model
-from test_lerobot import make_episode, write_dataset
+from test_lerobot import write_dataset
 from test_stage1 import tiny_cfg
 from unilact.config import Config, DataConfig, PolicyConfig, TrainConfig
 from unilact.data.cache import FrameCache, default_cache_dir
@@ -23,11 +23,6 @@ from unilact.train.stage2 import load_policy, pretrain
 from unilact.train.stage3 import finetune
 
 SPEC = LatentSpec("unilarn", 4, {"rgb": 16, "depth": 16, "unified": 16})
-
-
-@pytest.fixture(scope="module")
-def text_dir(tmp_path_factory):
-    return save_tiny_text_model(tmp_path_factory.mktemp("text") / "bert")
 
 
 def tiny_policy_cfg(text_dir, **kw) -> PolicyConfig:
@@ -138,16 +133,6 @@ def test_tiny_model_overfits_one_batch(text_dir):
 
 
 # ---------------------------------------------------------------- the stages end to end, tiny
-
-
-@pytest.fixture(scope="module")
-def data_and_lam(tmp_path_factory):
-    rng = np.random.default_rng(0)
-    root = tmp_path_factory.mktemp("s23")
-    eps = [make_episode(rng, t=18, index=i, role=("demo", "video")[i % 2]) for i in range(4)]
-    dataset = write_dataset(root / "ds", eps)
-    lam = train_lam(dataset, root / "lam", tiny_cfg(steps=3), progress=False)
-    return dataset, lam
 
 
 def stage_cfg(text_dir, steps=6, holdout=0.0, **policy) -> Config:

@@ -9,13 +9,10 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
-from fixtures.tiny_models import save_tiny_text_model
-from test_lerobot import make_episode, write_dataset
 from test_policy import stage_cfg
-from test_stage1 import _free_port, tiny_cfg
+from test_stage1 import _free_port
 from unilact.config import load_config
 from unilact.train.loop import NonFiniteLoss
-from unilact.train.stage1 import train_lam
 from unilact.train.stage3 import finetune
 
 STEPS, LR = 4, 1e-3  # stage_cfg's lr
@@ -24,14 +21,9 @@ KEY_BIAS_ATOL = STEPS * LR  # attention key biases: see the docstring below
 
 
 @pytest.fixture(scope="module")
-def bundle(tmp_path_factory):
-    """(dataset, LAM run, tiny text model): 4 episodes of 18 frames (2 demos) and a 3-step LAM."""
-    rng = np.random.default_rng(0)
-    root = tmp_path_factory.mktemp("scaleout")
-    eps = [make_episode(rng, t=18, index=i, role=("demo", "video")[i % 2]) for i in range(4)]
-    dataset = write_dataset(root / "ds", eps)
-    lam = train_lam(dataset, root / "lam", tiny_cfg(steps=3), progress=False)
-    return dataset, lam, save_tiny_text_model(root / "bert")
+def bundle(data_and_lam, text_dir):
+    """(dataset, LAM run, tiny text model): test_policy's 4 episodes of 18 frames (2 demos) and 3-step LAM."""
+    return (*data_and_lam, text_dir)
 
 
 def deterministic_cfg(text_dir, steps: int = STEPS, chunk: int = 5, **policy):

@@ -212,7 +212,9 @@ def cmd_info(args) -> int:
           f"{(total - trainable) / 1e6:.2f} M frozen")  # fmt: skip
     for name, part in (("IDM", lam.idm), ("FDM", lam.fdm)):
         print(f"    {name}s: {count_parameters(part) / 1e6:.2f} M trainable")
-    policy = policy_for_info(cfg)
+    from unilact.models.policy import policy_for_preset
+
+    policy = policy_for_preset(cfg, action_dim=7, meta=True)
     trainable, total = count_parameters(policy), count_parameters(policy, trainable_only=False)
     print(f"  stages 2-3 UniLACT GPT ({cfg.policy.depth} x {cfg.policy.width}, text {cfg.policy.text_encoder}, "
           f"image encoder {cfg.policy.encoder}): {trainable / 1e6:.2f} M trainable, "
@@ -238,23 +240,6 @@ def _policy_info(run: str) -> int:
     print(f"  data: {meta['dataset']} at {meta['resolution']} px, {len(meta['train_episodes'])} training / "
           f"{len(meta['val_episodes'])} held-out episodes; LAM {meta.get('lam')}; init {meta.get('init')}")  # fmt: skip
     return 0
-
-
-def policy_for_info(cfg):
-    """The policy of a preset at full size with unloaded frozen parts (meta device: no memory)."""
-    import torch
-
-    from unilact.models.policy import LATENT_INPUTS, LatentSpec, UniLACT
-    from unilact.models.text import TextEncoder
-
-    lam = cfg.lam
-    spec = LatentSpec(lam.mode, lam.queries, {"rgb": lam.codebook_size, "depth": lam.codebook_size,
-                                              "unified": lam.unified_codebook_size})  # fmt: skip
-    spec.sizes = {c: n for c, n in spec.sizes.items() if c in set(LATENT_INPUTS[lam.mode].values()) | {"rgb", "depth"}}
-    text = TextEncoder.from_config(cfg.policy, unloaded_ok=True)
-    with torch.device("meta"):
-        return UniLACT(cfg.policy, spec, 7, cfg.data.action_chunk, spec.resolve(cfg.policy.targets, "policy.targets"),
-                       text=text, unloaded_ok=True)  # fmt: skip
 
 
 def build_parser() -> argparse.ArgumentParser:

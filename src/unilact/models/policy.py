@@ -16,6 +16,7 @@ inference is exactly the blocked case.
 
 from __future__ import annotations
 
+import contextlib
 from dataclasses import dataclass
 
 import torch
@@ -272,12 +273,16 @@ class UniLACT(nn.Module):
         return {k: v for k, v in self.state_dict().items() if not any(k.startswith(s) for s in skip)}
 
 
-def policy_for_preset(cfg, action_dim: int = 4, unloaded_ok: bool = True) -> UniLACT:
-    """The GPT of a preset with random weights over a `unilarn` LAM's code sizes (benchmarks, sizes):
-    frozen parts with random weights when their checkpoint directories are not set."""
+def policy_for_preset(cfg, action_dim: int = 4, unloaded_ok: bool = True, meta: bool = False) -> UniLACT:
+    """The GPT a preset describes, with random weights, over the codes its `lam.mode` LAM labels
+    (benchmarks, `unilact info`). Frozen parts get random weights when their directories are unset;
+    `meta` builds the GPT on the meta device (sizes only, no memory)."""
     lam = cfg.lam
-    spec = LatentSpec("unilarn", lam.queries, {"rgb": lam.codebook_size, "depth": lam.codebook_size,
-                                               "unified": lam.unified_codebook_size})  # fmt: skip
-    text = TextEncoder.from_config(cfg.policy, unloaded_ok=unloaded_ok)
-    return UniLACT(cfg.policy, spec, action_dim, cfg.data.action_chunk, list(TARGET_CODE), text=text,
-                   unloaded_ok=unloaded_ok)  # fmt: skip
+    size = {"rgb": lam.codebook_size, "depth": lam.codebook_size, "unified": lam.unified_codebook_size}
+    inputs = LATENT_INPUTS[lam.mode]
+    codes = set(inputs.values()) | {TARGET_CODE[t] for t in inputs}
+    spec = LatentSpec(lam.mode, lam.queries, {c: size[c] for c in codes})
+    text = TextEncoder.from_config(cfg.policy, unloaded_ok=unloaded_ok)  # real weights load outside `meta`
+    with torch.device("meta") if meta else contextlib.nullcontext():
+        return UniLACT(cfg.policy, spec, action_dim, cfg.data.action_chunk,
+                       spec.resolve(cfg.policy.targets, "policy.targets"), text=text, unloaded_ok=unloaded_ok)  # fmt: skip

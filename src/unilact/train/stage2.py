@@ -58,15 +58,20 @@ def latent_loss(model, batch: dict, label_set: str, target: str, with_actions: b
     return loss, logs, out
 
 
+def eval_batches(model, dataset, idx: np.ndarray, batch_size: int = 64):
+    """Collated batches of dataset[idx] on the model's device, each sample loaded once."""
+    device = next(core(model).parameters()).device
+    for start in range(0, len(idx), batch_size):
+        yield to_device(collate([dataset[int(i)] for i in idx[start : start + batch_size]]), device)
+
+
 @torch.no_grad()
 def latent_accuracy(model, dataset, idx: np.ndarray, label_set: str, batch_size: int = 64) -> dict:
     """Held-out teacher-forced top-1 accuracy and cross-entropy per target modality."""
     m = core(model)
-    device = next(m.parameters()).device
     sums: dict[str, float] = {}
-    for t in m.targets:
-        for start in range(0, len(idx), batch_size):
-            batch = to_device(collate([dataset[int(i)] for i in idx[start : start + batch_size]]), device)
+    for batch in eval_batches(m, dataset, idx, batch_size):
+        for t in m.targets:
             _, logs, _ = latent_loss(m, batch, label_set, t)
             for k, v in logs.items():
                 sums[k] = sums.get(k, 0.0) + v * len(batch["rgb"])

@@ -24,9 +24,10 @@ from unilact.config import Config
 from unilact.data.cache import build_cache
 from unilact.errors import ConfigError, UnilactError
 from unilact.models.policy import TARGET_CODE, LatentSpec, UniLACT
-from unilact.train.loop import collate, is_main, prepare_run_dir, to_device, train
+from unilact.train.loop import collate, is_main, prepare_run_dir, train
 from unilact.train.stage2 import (
     core,
+    eval_batches,
     labelled_cache,
     latent_loss,
     load_weights,
@@ -80,11 +81,13 @@ def action_metrics(model, dataset, idx: np.ndarray, label_set: str | None, batch
     """Held-out demos: L1 of the arm actions in dataset units and gripper accuracy, acting with
     decoded latents and without; plus teacher-forced latent accuracy of the fine-tuning targets."""
     m = core(model)
-    device = next(m.parameters()).device
+    targets = finetune_targets(m) if label_set is not None else []
     sums: dict[str, float] = {}
     count = 0.0
-    for start in range(0, len(idx), batch_size):
-        batch = to_device(collate([dataset[int(i)] for i in idx[start : start + batch_size]]), device)
+    for batch in eval_batches(m, dataset, idx, batch_size):
+        for t in targets:  # over every sample, with or without actions
+            _, logs, _ = latent_loss(m, batch, label_set, t)
+            sums[f"acc_{t}"] = sums.get(f"acc_{t}", 0.0) + logs[f"acc_{t}"] * len(batch["rgb"])
         mask = batch["action_mask"]
         n = mask.sum().item()
         if n == 0:
@@ -101,16 +104,7 @@ def action_metrics(model, dataset, idx: np.ndarray, label_set: str | None, batch
                 right = (pred[..., g] > 0) == (batch["actions"][..., g] > 0)
                 sums[f"gripper_acc_{mode}"] = sums.get(f"gripper_acc_{mode}", 0.0) + right[mask].sum().item()
         count += n
-    out = {k: v / max(count, 1.0) for k, v in sums.items()}
-    if label_set is not None and m.latent is not None:
-        for t in finetune_targets(m):
-            tf = 0.0
-            for start in range(0, len(idx), batch_size):
-                batch = to_device(collate([dataset[int(i)] for i in idx[start : start + batch_size]]), device)
-                _, logs, _ = latent_loss(m, batch, label_set, t)
-                tf += logs[f"acc_{t}"] * len(batch["rgb"])
-            out[f"acc_{t}"] = tf / len(idx)
-    return out
+    return {k: v / (len(idx) if k.startswith("acc_") else max(count, 1.0)) for k, v in sums.items()}
 
 
 def finetune_targets(model: UniLACT) -> list[str]:
