@@ -13,7 +13,7 @@ lam:
   mode: unilarn
   image_size: 64
 lam_train:
-  steps: 1500
+  steps: 1000             # sized so that `unilact pipeline` fits in an hour on 2 cores (docs/results/)
   batch_size: 32
   lr: 3.0e-4
   eval_every: 250
@@ -26,14 +26,16 @@ policy:
   image_size: 64
   patch: 8
 pretrain:
-  steps: 1000
+  steps: 800
   batch_size: 32
   lr: 3.0e-4
   eval_every: 250
   ckpt_every: 250
 finetune:
-  steps: 1000
+  steps: 800
   batch_size: 32
   lr: 3.0e-4
   eval_every: 250
   ckpt_every: 250
+eval:
+  num_envs: 5             # 5 episodes of a task in lockstep, one batched policy call per re-plan
