@@ -1,13 +1,18 @@
 # The README's two commands. Both run the same idempotent set-up first.
-.PHONY: setup demo test lint
+.PHONY: setup demo smoke test lint
 
 setup:
 	@scripts/setup.sh
 
-# The main job on the embedded default: a small MT10 RGB-D dataset (5 episodes per task).
+# The main job on the embedded default (cpu preset): the whole pipeline on Meta-World MT10 —
+# collect, UniLARN, latent pretraining, fine-tuning, closed-loop evaluation, and the RGB-only and
+# no-latent baselines — into runs/pipeline/report.md. Resumes where it stopped when run again.
 demo: setup
-	.venv/bin/unilact collect --out runs/mt10-demo --tasks mt10 --episodes-per-task 5 --workers 2
-	.venv/bin/unilact validate runs/mt10-demo
+	.venv/bin/unilact pipeline --out runs/pipeline
+
+# Every stage of the pipeline for real at tiny size (about a minute).
+smoke: setup
+	.venv/bin/unilact pipeline --preset smoke --out runs/pipeline-smoke
 
 # The fast test set (slow tests are marked and excluded by default).
 test: setup

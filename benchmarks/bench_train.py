@@ -14,6 +14,12 @@ peak is this machine's dense fp32 matmul rate, measured in the same run with the
 of the slowest GPT stage's top ops shows where the time goes.
 
     .venv/bin/python benchmarks/bench_train.py [--threads 2] [--batch-size 64] [--steps 10]
+    .venv/bin/python benchmarks/bench_train.py --feature-cache [paper] --batch-size 4 --steps 3
+
+`--feature-cache` times stages 1-2 of a frozen-encoder preset (the paper's MAE ViT-L/16, random
+weights) twice in the same run: running the frozen encoder on every batch, and reading its
+precomputed float16 features as `data.feature_cache` does (the feature tensors are built once
+from the same batch).
 """
 
 from __future__ import annotations
@@ -35,7 +41,7 @@ from unilact.models.policy import UniLACT, policy_for_preset
 from unilact.models.unilarn import UniLARN
 from unilact.sim.instructions import training_instructions
 from unilact.train.loop import configure_optimizer
-from unilact.train.stage1 import lam_step_loss
+from unilact.train.stage1 import lam_step_loss, pair_inputs
 from unilact.train.stage2 import latent_loss
 from unilact.train.stage3 import action_loss
 
@@ -102,6 +108,43 @@ def stage3(preset: str, b: int) -> Stage:
         return lat + action_loss(m, out, x)[0]
 
     return Stage("stage3 GPT actions", model, policy_batch(model, b), loss)
+
+
+def with_features(stage: Stage) -> Stage:
+    """The same stage reading precomputed frozen-encoder features (float16, as the feature cache
+    stores them) instead of running the encoder: what `data.feature_cache` does in training."""
+    m, batch = stage.model, dict(stage.batch)
+    with torch.no_grad():
+        if isinstance(m, UniLARN):
+            o_t, o_h = pair_inputs(batch, m.modalities)
+            for mod in m.modalities:
+                f = m.idm[mod].encoder(torch.cat([o_t[mod], o_h[mod]]))  # (2B, L, F)
+                batch[f"feat_{mod}"] = torch.stack(f.chunk(2), dim=1).half()  # (B, 2, L, F)
+        else:
+            batch["feat_rgb"] = m.image(batch["rgb"].float() / 255.0).half()  # (B, L, F)
+    return Stage(stage.name + " +cache", m, batch, stage.loss)
+
+
+def stage1_frozen(preset: str, b: int) -> Stage:
+    """Stage 1 with the preset's frozen MAE (random weights when lam.mae_dir is unset)."""
+    cfg = load_config(preset)
+    torch.manual_seed(0)
+    model = UniLARN(cfg.lam, unloaded_ok=True)
+    s = cfg.data.resolution
+    batch = {"rgb": torch.randint(0, 256, (b, 2, 3, s, s), dtype=torch.uint8), "depth": torch.rand(b, 2, 1, s, s)}
+    return Stage("stage1 UniLARN", model, batch, lambda m, x, step: lam_step_loss(m, x, step)[0])
+
+
+def feature_cache_rows(preset: str, b: int, steps: int) -> list[tuple[dict, dict]]:
+    """(encoder every step, cached features) for stages 1 and 2 of a frozen-encoder preset."""
+    cfg = load_config(preset)
+    if cfg.lam.encoder != "mae" or cfg.policy.encoder != "mae":
+        raise SystemExit(f"--feature-cache: preset {preset!r} has no frozen image encoder (encoder: mae)")
+    rows = []
+    for make in (stage1_frozen, stage2):
+        plain = make(preset, b)
+        rows.append((bench(plain, steps, warmup=1), bench(with_features(plain), steps, warmup=1)))
+    return rows
 
 
 # ---------------------------------------------------------------- measuring
@@ -203,8 +246,14 @@ def main() -> None:
     p.add_argument("--batch-size", type=int, default=64)
     p.add_argument("--steps", type=int, default=10, help="timed steps per stage (after 3 warm-up steps)")
     p.add_argument("--no-profile", action="store_true", help="skip the torch.profiler table")
+    p.add_argument("--feature-cache", metavar="PRESET", nargs="?", const="paper",
+                   help="instead: stages 1-2 of a frozen-encoder preset (default paper) with the frozen encoder "
+                        "run every step vs reading cached features (ratio)")  # fmt: skip
     args = p.parse_args()
     torch.set_num_threads(args.threads)
+    if args.feature_cache:
+        print_feature_cache(args.feature_cache, args.batch_size, args.steps)
+        return
     peak = matmul_peak()
     rows = [bench(make(args.preset, args.batch_size), args.steps) for make in (stage1, stage2, stage3)]
     peak = max(peak, matmul_peak())  # again after the stages: the machine is shared, keep the best
@@ -221,6 +270,20 @@ def main() -> None:
         make = stage2 if worst["name"].startswith("stage2") else stage3
         print(f"\nwhere {worst['name']}'s time goes (torch.profiler, 3 steps, top ops by self CPU time)")
         print(profile(make(args.preset, args.batch_size), worst["gflop"] * 1e9))
+
+
+def print_feature_cache(preset: str, b: int, steps: int) -> None:
+    rows = feature_cache_rows(preset, b, steps)
+    print(f"frozen-encoder feature cache, preset {preset}, batch {b}, {torch.get_num_threads()} threads, "
+          f"median of {steps} steps, both variants in this run")  # fmt: skip
+    print(f"{'stage':16s} {'encoder ms':>11s} {'cached ms':>10s} {'ratio':>6s} {'GFLOP enc':>10s} "
+          f"{'GFLOP cached':>13s} {'FLOP ratio':>10s}")  # fmt: skip
+    for full, cached in rows:
+        print(f"{full['name']:16s} {full['step_ms']:11.0f} {cached['step_ms']:10.0f} "
+              f"{full['step_ms'] / cached['step_ms']:5.2f}x {full['gflop']:10.1f} {cached['gflop']:13.1f} "
+              f"{full['gflop'] / cached['gflop']:9.2f}x")  # fmt: skip
+    print("target: >= 3x faster stage-1 steps with the cache. The FLOP ratio is the ceiling: the frozen "
+          "encoder's forward is all the cache removes; the trainable parts still run forward + backward")
 
 
 if __name__ == "__main__":

@@ -6,7 +6,9 @@ data:
   resolution: 224
   frame_offset: 5
   depth_norm: minmax
-  augment_shift: 8
+  augment_shift: 8       # stage 3 only while feature_cache is on
+  feature_cache: true     # stages 1-2 read MAE ViT-L features computed once into the cache (~0.4 MB per frame
+                          # and modality) instead of running the frozen encoder every step; false = run it, with shifts
 lam:
   mode: unilarn
   encoder: mae

@@ -20,6 +20,14 @@ def text_dir(tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
+def tiny_mae(tmp_path_factory):
+    """A tiny random ViTMAE checkpoint directory (the paper preset's frozen image encoder class)."""
+    from fixtures.tiny_models import save_tiny_mae
+
+    return save_tiny_mae(tmp_path_factory.mktemp("mae"))
+
+
+@pytest.fixture(scope="module")
 def data_and_lam(tmp_path_factory):
     """(dataset, LAM run): 4 synthetic episodes of 18 frames (2 demos) and a 3-step tiny LAM."""
     from test_lerobot import make_episode, write_dataset

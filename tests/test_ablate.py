@@ -29,6 +29,26 @@ def test_one_lam_per_mode_and_identical_variants_trained_once(tmp_path):
         build_ablation(tmp_path, load_config("smoke"), tables=["modality", "speed"], progress=False)
 
 
+def test_stage2_runs_shared_by_variants_that_differ_only_in_finetuning(tmp_path):
+    stages = [n for n, _ in build_ablation(tmp_path, load_config("smoke"), dataset=tmp_path / "d",
+                                           progress=False).stages]  # fmt: skip
+    # pre-urd-ft-urd fine-tunes from unilarn's stage-2 run; pre-u-ft-u from pre-u-ft-urd's
+    assert "finetune-pre-urd-ft-urd-s0" in stages and "pretrain-pre-urd-ft-urd-s0" not in stages
+    assert "pretrain-pre-u-ft-urd-s0" in stages and "pretrain-pre-u-ft-u-s0" not in stages
+    assert "finetune-pre-u-ft-u-s0" in stages
+
+
+def test_given_lams_are_used_instead_of_training_them(tmp_path, data_and_lam):
+    _, lam = data_and_lam  # a unilarn LAM
+    stages = [n for n, _ in build_ablation(tmp_path, load_config("smoke"), dataset=tmp_path / "d",
+                                           lams={"unilarn": lam}, progress=False).stages]  # fmt: skip
+    assert "train-lam-unilarn" not in stages and "label-unilarn" in stages and "train-lam-rgb" in stages
+    with pytest.raises(ConfigError, match="trained in mode 'unilarn'"):
+        build_ablation(tmp_path, load_config("smoke"), dataset=tmp_path / "d", lams={"rgb": lam}, progress=False)
+    with pytest.raises(ConfigError, match="not a trained LAM"):
+        build_ablation(tmp_path, load_config("smoke"), dataset=tmp_path / "d", lams={"rgb": tmp_path}, progress=False)
+
+
 def test_report_averages_seeds(tmp_path):
     for name, seed, seen in (("rgb", 0, 0.2), ("rgb", 1, 0.4), ("unilarn", 0, 0.6)):
         d = tmp_path / "runs" / f"{name}-s{seed}" / "eval"

@@ -187,18 +187,6 @@ def _ddp_check(rank, world, port, dataset, out):
     torch.distributed.destroy_process_group()
 
 
-@pytest.fixture(scope="module")
-def tiny_mae(tmp_path_factory):
-    """A randomly initialised ViTMAE of the class the paper preset loads, saved like a checkpoint."""
-    from transformers import ViTMAEConfig, ViTMAEModel
-
-    path = tmp_path_factory.mktemp("mae")
-    torch.manual_seed(0)
-    ViTMAEModel(ViTMAEConfig(hidden_size=32, num_hidden_layers=1, num_attention_heads=2, intermediate_size=64,
-                             image_size=32, patch_size=8)).save_pretrained(path)  # fmt: skip
-    return path
-
-
 def test_mae_encoder_is_frozen_shared_and_not_saved(tiny_mae, tmp_path):
     from unilact.train.stage1 import save_lam
 

@@ -20,8 +20,9 @@ from pathlib import Path
 
 import numpy as np
 
-from unilact.config import Config
+from unilact.config import LAM_MODES, Config
 from unilact.pipeline import Pipeline, write_text_atomic
+from unilact.train.stage3 import FINETUNE_ONLY
 
 TABLES = ("modality", "outputs", "task")
 
@@ -58,7 +59,9 @@ def variants(tables=TABLES) -> list[Variant]:
 
 
 def build_ablation(out: str | Path, cfg: Config, seeds: int = 1, tables=TABLES, dataset: str | Path | None = None,
-                   progress: bool = True) -> Pipeline:  # fmt: skip
+                   lams: dict[str, str | Path] | None = None, progress: bool = True) -> Pipeline:  # fmt: skip
+    """The ablation as pipeline stages. `lams` {mode: run dir}: stage-1 LAMs trained already (e.g.
+    by `unilact pipeline` on the same dataset), used instead of training that mode again."""
     from unilact.errors import ConfigError
     from unilact.pipeline import evaluate_stage
     from unilact.sim.collect import collect
@@ -69,37 +72,55 @@ def build_ablation(out: str | Path, cfg: Config, seeds: int = 1, tables=TABLES, 
     bad = [t for t in tables if t not in TABLES]
     if bad:
         raise ConfigError(f"ablate --tables: {bad} not among {', '.join(TABLES)}")
+    lams = {m: Path(r) for m, r in (lams or {}).items()}
+    for mode, run in lams.items():
+        if mode not in LAM_MODES:
+            raise ConfigError(f"ablate --lam {mode}={run}: {mode!r} is not a LAM mode ({', '.join(LAM_MODES)})")
+        if not (run / "config.json").is_file():
+            raise ConfigError(f"ablate --lam {mode}={run}: not a trained LAM run (no config.json)")
+        trained = json.loads((run / "config.json").read_text())["lam"]["mode"]
+        if trained != mode:
+            raise ConfigError(f"ablate --lam {mode}={run}: that LAM was trained in mode {trained!r}")
     out = Path(out)
     data = Path(dataset) if dataset else out / "data"
     p = Pipeline(out, cfg, progress)
     if dataset is None:
         p.add("collect", lambda: collect(cfg.collect, data, resume=True, progress=progress))
     runs = variants(tables)
+    lam_dir = {}
     for mode in dict.fromkeys(v.lam_mode for v in runs if v.lam_mode):
-        lam_cfg = dataclasses.replace(cfg, lam=dataclasses.replace(cfg.lam, mode=mode))
-        lam = out / f"lam-{mode}"
-        p.add(f"train-lam-{mode}", lambda c=lam_cfg, r=lam: train_lam(data, r, c, progress=progress))
-        p.add(f"label-{mode}", lambda r=lam: ensure_labels(r, data, progress=progress))
+        lam_dir[mode] = lams.get(mode, out / f"lam-{mode}")
+        if mode not in lams:
+            lam_cfg = dataclasses.replace(cfg, lam=dataclasses.replace(cfg.lam, mode=mode))
+            p.add(f"train-lam-{mode}", lambda c=lam_cfg, r=lam_dir[mode]: train_lam(data, r, c, progress=progress))
+        p.add(f"label-{mode}", lambda r=lam_dir[mode]: ensure_labels(r, data, progress=progress))
     done: dict[tuple, Path] = {}  # identical (LAM, policy settings, seed) runs are trained once
+    pretrained: dict[tuple, Path] = {}  # and so are identical stage-2 runs (fine-tuning-only keys differ)
     for v in runs:
         for seed in range(seeds):
             c = _variant_cfg(cfg, v, seed)
-            key = (v.lam_mode, json.dumps(dataclasses.asdict(c.policy), sort_keys=True), seed)
+            key = (v.lam_mode, _policy_key(c, set()), seed)
             run = out / "runs" / f"{v.name}-s{seed}"
             if key in done:
                 _alias(p, run, done[key], v, seed)
                 continue
             done[key] = run
-            lam = out / f"lam-{v.lam_mode}" if v.lam_mode else None
+            lam = lam_dir.get(v.lam_mode)
+            init = None
             if lam is not None:
-                p.add(f"pretrain-{v.name}-s{seed}",
-                      lambda c=c, r=run, lam=lam: pretrain(lam, data, r / "pretrain", c, progress=progress))  # fmt: skip
+                init = pretrained.setdefault((v.lam_mode, _policy_key(c, FINETUNE_ONLY), seed), run / "pretrain")
+                if init == run / "pretrain":
+                    p.add(f"pretrain-{v.name}-s{seed}",
+                          lambda c=c, r=run, lam=lam: pretrain(lam, data, r / "pretrain", c, progress=progress))  # fmt: skip
             p.add(f"finetune-{v.name}-s{seed}",
-                  lambda c=c, r=run, lam=lam: finetune(data, r / "finetune", c, init=(r / "pretrain") if lam else None,
-                                                       progress=progress))  # fmt: skip
+                  lambda c=c, r=run, i=init: finetune(data, r / "finetune", c, init=i, progress=progress))  # fmt: skip
             p.add(f"eval-{v.name}-s{seed}", lambda c=c, r=run: evaluate_stage(r / "finetune", r / "eval", c, progress))
-    p.add("report", lambda: write_ablation_report(out, cfg, runs, seeds))
+    p.add("report", lambda: write_ablation_report(out, cfg, runs, seeds, lam_dir))
     return p
+
+
+def _policy_key(cfg: Config, ignore: set[str]) -> str:
+    return json.dumps({k: v for k, v in dataclasses.asdict(cfg.policy).items() if k not in ignore}, sort_keys=True)
 
 
 def _variant_cfg(cfg: Config, v: Variant, seed: int) -> Config:
@@ -131,6 +152,17 @@ def _rates(out: Path, v: Variant, seeds: int) -> dict | None:
         "n": len(results), "results": results}  # fmt: skip
 
 
+def _lam_steps(cfg: Config, lam_dir: dict[str, Path]) -> str:
+    """`1000 steps`, or per mode when the LAMs were trained for different numbers of steps."""
+    steps = {}
+    for mode, run in lam_dir.items():
+        meta = run / "config.json"
+        steps[mode] = json.loads(meta.read_text()).get("step", "?") if meta.is_file() else cfg.lam_train.steps
+    if len(set(steps.values())) <= 1:
+        return f"{next(iter(steps.values()), cfg.lam_train.steps)} steps"
+    return "steps " + ", ".join(f"{m} {n}" for m, n in steps.items())
+
+
 def _fmt(values: list[float]) -> str:
     if not values:
         return "–"
@@ -139,13 +171,17 @@ def _fmt(values: list[float]) -> str:
     return f"{100 * np.mean(values):.1f} ± {100 * np.std(values):.1f}"
 
 
-def write_ablation_report(out: Path, cfg: Config, runs: list[Variant], seeds: int) -> Path:
+def write_ablation_report(out: Path, cfg: Config, runs: list[Variant], seeds: int,
+                          lam_dir: dict[str, Path] | None = None) -> Path:  # fmt: skip
     titles = {"modality": "(a) Latent modality of pretraining", "outputs": "(b) Output modalities",
               "task": "(c) Single- vs multi-task latent targets"}  # fmt: skip
     lines = ["# Ablations", "",
              f"Success rate in % on Meta-World ({', '.join(cfg.eval.tasks)}), {cfg.eval.episodes} evaluation episodes per "
              f"task on unseen layouts, mean ± std over {seeds} policy seed(s) (one LAM per mode). Seen tasks have demos; "
-             "unseen tasks only action-free video.", ""]  # fmt: skip
+             "unseen tasks only action-free video.", "",
+             f"Scale: stage 1 {_lam_steps(cfg, lam_dir or {})} at batch {cfg.lam_train.batch_size}; stage 2 "
+             f"{cfg.pretrain.steps} steps at batch {cfg.pretrain.batch_size}; stage 3 {cfg.finetune.steps} steps at "
+             f"batch {cfg.finetune.batch_size} (all settings: `config.yaml`).", ""]  # fmt: skip
     for table in dict.fromkeys(v.table for v in runs):
         lines += [f"## {titles[table]}", "", "| variant | seen | unseen | overall | seeds |", "|---|---|---|---|---|"]
         for v in (v for v in runs if v.table == table):

@@ -153,10 +153,17 @@ def cmd_eval(args) -> int:
 
 def cmd_ablate(args) -> int:
     from unilact.ablate import build_ablation
+    from unilact.errors import ConfigError
 
     cfg = _load(args, {})
     tables = [t.strip() for t in args.tables.split(",")]
-    build_ablation(args.out, cfg, seeds=args.seeds, tables=tables, dataset=args.dataset,
+    lams = {}
+    for item in args.lam:
+        mode, sep, run = item.partition("=")
+        if not sep or not run:
+            raise ConfigError(f"ablate --lam {item!r}: expected MODE=RUN_DIR, e.g. unilarn=runs/pipeline/lam-unilact")
+        lams[mode] = run
+    build_ablation(args.out, cfg, seeds=args.seeds, tables=tables, dataset=args.dataset, lams=lams,
                    progress=not args.quiet).run()  # fmt: skip
     print(f"{args.out}: ablations done; report {args.out}/report.md")
     return 0
@@ -365,6 +372,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--dataset", help="an existing dataset to use (default: collect one with the preset)")
     p.add_argument("--seeds", type=int, default=1, help="policy seeds per variant (mean +- std)")
     p.add_argument("--tables", default="modality,outputs,task", help="which tables: modality,outputs,task")
+    p.add_argument("--lam", action="append", default=[], metavar="MODE=RUN",
+                   help="use a LAM trained already on this dataset for MODE (repeatable), e.g. rgb=runs/p/lam-rgb")  # fmt: skip
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     _add_config_args(p)
     p.set_defaults(func=cmd_ablate)

@@ -131,6 +131,10 @@ class DataConfig:
         action_chunk: actions per policy sample (stage 3), padded with a mask at episode ends.
         augment_shift: random-shift augmentation in pixels (0 = off), the same for RGB and depth
             and for both frames of a pair.
+    Frozen encoders:
+        feature_cache: when the image encoder is frozen (`encoder: mae`), stages 1 and 2 compute
+            its features once into the cache and read them instead of running it every step
+            (`unilact.data.features`); those stages then train without augment_shift.
     """
 
     rgb_key: str | None = None
@@ -144,6 +148,7 @@ class DataConfig:
     frame_offset_s: float | None = None
     action_chunk: int = 5
     augment_shift: int = 4
+    feature_cache: bool = True
 
     def __post_init__(self):
         if not 16 <= self.resolution <= 1024:

@@ -5,7 +5,9 @@
   a_t .. a_{t+k-1} with a mask that is False past the episode's end.
 
 Random-shift augmentation draws one shift per sample and applies it to every image of the sample
-(both frames, RGB and depth), so the modalities never drift apart.
+(both frames, RGB and depth), so the modalities never drift apart. With `features` (a frozen
+encoder's precomputed outputs, `unilact.data.features`) each item also carries `feat_<modality>`,
+the encoder's rows for its frames; those are of unshifted frames, so augmentation must be off.
 """
 
 from __future__ import annotations
@@ -73,8 +75,11 @@ def _shift_axis(im: np.ndarray, d: int, axis: int) -> np.ndarray:
 
 
 class _Windows(Dataset):
-    def __init__(self, cache: FrameCache, roles, episodes, shift: int, seed: int):
+    def __init__(self, cache: FrameCache, roles, episodes, shift: int, seed: int, features: dict | None = None):
+        if features and shift:
+            raise DatasetError("precomputed encoder features are of unshifted frames; use augment shift 0 with them")
         self.cache, self.shift, self.seed, self.epoch = cache, shift, seed, 0
+        self.features = features or {}  # {modality: (N, L, F) array}
         self.episode_ids = select_episodes(cache, roles, episodes)
         self.frame_episode = cache.episode_of_frame()  # (N,) episode of every cached frame
 
@@ -92,12 +97,13 @@ class PairWindows(_Windows):
 
     Item: rgb (2, 3, S, S) uint8 [o_t, o_{t+H}]; depth (2, 1, S, S) float32 in [0, 1] and
     depth_valid (2, 1, S, S) bool when the cache has depth; actions (H, A) float32 = a_t..a_{t+H-1}
-    and has_actions (for latent-to-action probes only); episode, t (frame within the episode).
+    and has_actions (for latent-to-action probes only); episode, t (frame within the episode);
+    feat_<m> (2, L, F) for each modality in `features`.
     """
 
     def __init__(self, cache: FrameCache, offset: int, roles=ROLES_ALL, episodes=None, shift: int = 0, seed: int = 0,
-                 invalid_fill: float = 1.0):  # fmt: skip
-        super().__init__(cache, roles, episodes, shift, seed)
+                 invalid_fill: float = 1.0, features: dict | None = None):  # fmt: skip
+        super().__init__(cache, roles, episodes, shift, seed, features)
         if offset < 1:
             raise DatasetError(f"frame offset H={offset} must be >= 1")
         self.offset, self.invalid_fill = offset, invalid_fill
@@ -129,6 +135,8 @@ class PairWindows(_Windows):
             codes = images[1][:, None]
             item["depth"] = torch.from_numpy(depth_norm.decode(codes, self.invalid_fill))
             item["depth_valid"] = torch.from_numpy(codes > 0)
+        for m, feats in self.features.items():
+            item[f"feat_{m}"] = torch.from_numpy(np.asarray(feats[pair]))
         return item
 
 
@@ -137,12 +145,12 @@ class PolicyWindows(_Windows):
 
     Item: rgb (3, S, S) uint8 = o_t; instruction str; latent targets {name: (tokens,) int64};
     actions (k, A) float32 = a_t..a_{t+k-1}, zero-padded; action_mask (k,) bool (False = padding
-    or an episode without actions); episode, t.
+    or an episode without actions); episode, t; feat_rgb (L, F) with RGB `features`.
     """
 
     def __init__(self, cache: FrameCache, chunk: int, roles=ROLES_ALL, episodes=None, labels=(), shift: int = 0,
-                 seed: int = 0):  # fmt: skip
-        super().__init__(cache, roles, episodes, shift, seed)
+                 seed: int = 0, features: dict | None = None):  # fmt: skip
+        super().__init__(cache, roles, episodes, shift, seed, features)
         self.chunk = chunk
         self.label_names = list(labels)
         self.labels = {}
@@ -173,7 +181,7 @@ class PolicyWindows(_Windows):
         actions[:n] = self.cache.actions[g : g + n]
         mask = np.zeros(self.chunk, bool)
         mask[:n] = meta["has_actions"]
-        return {
+        item = {
             "rgb": torch.from_numpy(np.ascontiguousarray(rgb.transpose(2, 0, 1))),
             "instruction": meta["instruction"],
             "targets": {k: torch.from_numpy(np.asarray(v[g], np.int64)) for k, v in self.labels.items()},
@@ -182,3 +190,6 @@ class PolicyWindows(_Windows):
             "episode": ep,
             "t": g - meta["start"],
         }
+        if "rgb" in self.features:
+            item["feat_rgb"] = torch.from_numpy(np.array(self.features["rgb"][g]))
+        return item

@@ -136,14 +136,15 @@ class UniLACT(nn.Module):
 
     # ---- the prefix: text + o_t
 
-    def prefix(self, rgb: torch.Tensor, texts: list[str]) -> tuple[torch.Tensor, torch.Tensor]:
-        """rgb (B, 3, S, S) uint8, texts -> tokens (B, Lt + V, W), key-valid mask (B, Lt + V)."""
-        feats, text_mask = self.text(texts)  # (B, Lt, Dt), (B, Lt)
-        text = self.text_proj(feats) + self.text_pos
+    def prefix(self, rgb: torch.Tensor, texts: list[str], feats: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """rgb (B, 3, S, S) uint8, texts -> tokens (B, Lt + V, W), key-valid mask (B, Lt + V).
+        feats: the frozen image encoder's (B, V', F) output for rgb, precomputed (then not run)."""
+        words, text_mask = self.text(texts)  # (B, Lt, Dt), (B, Lt)
+        text = self.text_proj(words) + self.text_pos
         keep = text_mask.any(0)  # drop padding columns no sample uses (exact: they are never attended)
         if not keep.all():
             text, text_mask = text[:, keep], text_mask[:, keep]
-        vis = self.image(rgb.float() / 255.0)  # (B, V', F)
+        vis = self.image(rgb.float() / 255.0) if feats is None else feats.to(self.visual_proj.weight.dtype)  # (B, V', F)
         if self.cfg.visual_pool:
             vis = _visual_pool(vis, self.cfg.visual_pool, self.image.has_cls)
         vis = self.visual_proj(vis) + self.visual_pos
@@ -165,14 +166,15 @@ class UniLACT(nn.Module):
     # ---- training forward
 
     def forward(self, rgb, texts, target: str | None, codes_in: torch.Tensor | None, with_actions: bool,
-                block_latents: torch.Tensor | None = None) -> dict:  # fmt: skip
+                block_latents: torch.Tensor | None = None, feats: torch.Tensor | None = None) -> dict:  # fmt: skip
         """One pass over a batch.
 
         target: the BOS to use (a target modality or MULTI), None = no latent segment at all.
         codes_in: (B, N) input codes (teacher forcing); with actions all N are fed, else N - 1.
         block_latents: (B,) bool, action queries of these samples cannot see the latent segment.
+        feats: precomputed frozen-encoder features of rgb (see `prefix`).
         -> logits {target: (B, N, K)}, arm (B, k, n_arm) normalised, gripper (B, k) logits."""
-        x, valid = self.prefix(rgb, texts)
+        x, valid = self.prefix(rgb, texts, feats)
         b, n_prefix = x.shape[:2]
         parts, n_lat = [x], 0
         if target is not None:

@@ -39,9 +39,13 @@ class IDM(nn.Module):
         self.transformer = Transformer(cfg.width, cfg.idm_depth, cfg.heads)
         self.proj_out = nn.Linear(cfg.width, cfg.code_dim)
 
-    def forward(self, o_t: torch.Tensor, o_h: torch.Tensor) -> torch.Tensor:
+    def forward(self, o_t: torch.Tensor, o_h: torch.Tensor, feats: torch.Tensor | None = None) -> torch.Tensor:
+        """feats: the frozen encoder's (2B, L, F) outputs for [o_t; o_h], precomputed (then the
+        encoder is not run)."""
         b = len(o_t)
-        feats = self.proj_in(self.encoder(torch.cat([o_t, o_h])))  # (2B, L, W)
+        if feats is None:
+            feats = self.encoder(torch.cat([o_t, o_h]))
+        feats = self.proj_in(feats.to(self.proj_in.weight.dtype))  # (2B, L, W)
         f_t, f_h = feats[:b] + self.frame[0], feats[b:] + self.frame[1]
         x = torch.cat([self.queries.expand(b, -1, -1), f_t, f_h], dim=1)  # (B, N + 2L, W)
         n = self.queries.shape[1]
@@ -154,9 +158,11 @@ class UniLARN(nn.Module):
             "rgb+depth": ("rgb", "depth"),
         }[self.cfg.mode]
 
-    def quantise(self, o_t: dict, o_h: dict) -> tuple[dict, dict, torch.Tensor]:
-        """-> (decoder conditioning per modality (B, N, D), code indices per name (B, N), VQ loss)."""
-        z = {m: self.idm[m](o_t[m], o_h[m]) for m in self.modalities}  # (B, N, D) each
+    def quantise(self, o_t: dict, o_h: dict, feats: dict | None = None) -> tuple[dict, dict, torch.Tensor]:
+        """-> (decoder conditioning per modality (B, N, D), code indices per name (B, N), VQ loss).
+        feats: {modality: (2B, L, F)} precomputed frozen-encoder outputs of [o_t; o_h], if any."""
+        feats = feats or {}
+        z = {m: self.idm[m](o_t[m], o_h[m], feats.get(m)) for m in self.modalities}  # (B, N, D) each
         mode, n = self.cfg.mode, self.cfg.queries
         codes, cond = {}, {}
         vq_loss = torch.zeros((), device=next(iter(z.values())).device)
@@ -178,9 +184,9 @@ class UniLARN(nn.Module):
             cond = {m: q_u for m in self.modalities}
         return cond, codes, vq_loss
 
-    def forward(self, o_t: dict, o_h: dict) -> dict:
+    def forward(self, o_t: dict, o_h: dict, feats: dict | None = None) -> dict:
         """o_t / o_h: {modality: (B, C, S, S) in [0, 1]} -> losses, reconstructions, codes."""
-        cond, codes, vq_loss = self.quantise(o_t, o_h)
+        cond, codes, vq_loss = self.quantise(o_t, o_h, feats)
         out = {"codes": codes, "vq_loss": vq_loss, "recon": {}, "mse": {}}
         loss = vq_loss
         for m in self.modalities:
@@ -192,9 +198,9 @@ class UniLARN(nn.Module):
         return out
 
     @torch.no_grad()
-    def encode(self, o_t: dict, o_h: dict) -> dict:
+    def encode(self, o_t: dict, o_h: dict, feats: dict | None = None) -> dict:
         """Code indices {name: (B, N)} for labelling; no codebook updates (eval mode)."""
-        return self.quantise(o_t, o_h)[1]
+        return self.quantise(o_t, o_h, feats)[1]
 
     def trainable_state_dict(self) -> dict:
         """State dict without frozen encoders (they are reloaded from their own directory)."""

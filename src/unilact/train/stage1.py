@@ -38,10 +38,17 @@ def pair_inputs(batch: dict, modalities) -> tuple[dict, dict]:
     return o_t, o_h
 
 
+def pair_features(batch: dict) -> dict | None:
+    """Precomputed frozen-encoder rows of a window batch: {m: (B, 2, L, F)} -> {m: (2B, L, F)},
+    ordered [o_t; o_{t+H}] as the IDM encodes them."""
+    feats = {k.removeprefix("feat_"): v for k, v in batch.items() if k.startswith("feat_")}
+    return {m: torch.cat([f[:, 0], f[:, 1]]) for m, f in feats.items()} or None
+
+
 def lam_step_loss(model, batch: dict, step: int) -> tuple[torch.Tensor, dict]:
     core = model.module if hasattr(model, "module") else model
     o_t, o_h = pair_inputs(batch, core.modalities)
-    out = model(o_t, o_h)
+    out = model(o_t, o_h, pair_features(batch))
     logs = {"loss": out["loss"].item(), "vq": out["vq_loss"].item()}
     logs |= {f"mse_{m}": v.item() for m, v in out["mse"].items()}
     return out["loss"], logs
@@ -102,13 +109,15 @@ def train_lam(
             "lam.image_size=%d is above the cache's %d px; frames are upsampled", cfg.lam.image_size, cache.resolution
         )
     train_eps, val_eps = split_episodes(cache, cfg.lam_train.holdout, seed=cfg.lam_train.seed)
-    train_set = PairWindows(cache, h, episodes=train_eps, shift=cfg.data.augment_shift, seed=cfg.lam_train.seed,
-                            invalid_fill=cfg.data.depth_invalid_fill)  # fmt: skip
+    torch.manual_seed(cfg.lam_train.seed)
+    model = UniLARN(cfg.lam, distributed=world > 1)
+    features = lam_features(cache, model, cfg, progress)
+    train_set = PairWindows(cache, h, episodes=train_eps, shift=0 if features else cfg.data.augment_shift,
+                            seed=cfg.lam_train.seed, invalid_fill=cfg.data.depth_invalid_fill,
+                            features=features)  # fmt: skip
     val_set = PairWindows(cache, h, episodes=val_eps or train_eps, invalid_fill=cfg.data.depth_invalid_fill)
     if len(train_set) == 0:
         raise UnilactError(f"{dataset}: no (o_t, o_t+H) pairs with H={h}; episodes are too short")
-    torch.manual_seed(cfg.lam_train.seed)
-    model = UniLARN(cfg.lam, distributed=world > 1)
     meta = {"frame_offset": h, "fps": cache.fps, "dataset": str(dataset), "cache": str(cache.path),
             "data": dataclasses.asdict(cfg.data), "train_episodes": train_eps, "val_episodes": val_eps}  # fmt: skip
     eval_idx = np.linspace(0, len(val_set) - 1, min(EVAL_PAIRS, len(val_set))).astype(int)
@@ -122,6 +131,18 @@ def train_lam(
     if is_main() and stop_after is None:
         write_lam_report(model.eval(), out, train_set, val_set, eval_idx, meta)
     return out
+
+
+def lam_features(cache: FrameCache, model: UniLARN, cfg: Config, progress: bool) -> dict | None:
+    """The frozen encoder's cached features for training (`data.feature_cache`), else None."""
+    if cfg.lam.encoder != "mae" or not cfg.data.feature_cache:
+        return None
+    from unilact.data.features import shared_features
+
+    encoder = model.idm[model.modalities[0]].encoder  # one frozen MAE for RGB and depth
+    log.info("stage 1 reads precomputed %s features (no random-shift augmentation)", cfg.lam.mae_dir)
+    return shared_features(cache, encoder, cfg.lam.mae_dir, model.modalities, cfg.data.depth_invalid_fill, progress,
+                           device=setup_distributed()[2])  # fmt: skip
 
 
 # ---------------------------------------------------------------- labelling

@@ -47,7 +47,7 @@ def latent_loss(model, batch: dict, label_set: str, target: str, with_actions: b
     m = core(model)
     code_in = m.input_code(m.targets[0] if target == MULTI else target)
     out = model(batch["rgb"], batch["instruction"], target, batch_codes(batch, label_set, code_in), with_actions,
-                block_latents)  # fmt: skip
+                block_latents, batch.get("feat_rgb"))  # fmt: skip
     loss, logs = 0.0, {}
     for t, logits in out["logits"].items():
         y = batch_codes(batch, label_set, TARGET_CODE[t])  # (B, N)
@@ -134,19 +134,32 @@ def load_policy(run: str | Path, device: str = "cpu") -> tuple[UniLACT, dict]:
 # ---------------------------------------------------------------- training
 
 
-def policy_data(cache: FrameCache, cfg: Config, section: str, roles, labels: list[str]):
-    """(train windows, held-out windows, train episodes, held-out episodes, evaluation indices)."""
+def policy_data(cache: FrameCache, cfg: Config, section: str, roles, labels: list[str], features: dict | None = None):
+    """(train windows, held-out windows, train episodes, held-out episodes, evaluation indices);
+    with `features` (precomputed frozen-encoder rows) the training windows carry them, unshifted."""
     tcfg = getattr(cfg, section)
     train_eps, val_eps = split_episodes(cache, tcfg.holdout, seed=tcfg.seed, roles=roles)
     if not train_eps:
         raise UnilactError(f"{cache.path}: no episodes with role {'/'.join(roles)} for {section}")
     train_set = PolicyWindows(cache, cfg.data.action_chunk, roles=roles, episodes=train_eps, labels=labels,
-                              shift=cfg.data.augment_shift, seed=tcfg.seed)  # fmt: skip
+                              shift=0 if features else cfg.data.augment_shift, seed=tcfg.seed,
+                              features=features)  # fmt: skip
     val_set = PolicyWindows(cache, cfg.data.action_chunk, roles=roles, episodes=val_eps or train_eps, labels=labels)
     if len(train_set) == 0:
         raise UnilactError(f"{cache.path}: no labelled frames for {section}; run `unilact label` first")
     idx = np.linspace(0, len(val_set) - 1, min(EVAL_SAMPLES, len(val_set))).astype(int)
     return train_set, val_set, train_eps, val_eps, idx
+
+
+def policy_features(cache: FrameCache, model: UniLACT, cfg: Config, progress: bool) -> dict | None:
+    """{"rgb": cached frozen-encoder features} for stage 2 (`data.feature_cache`), else None."""
+    if cfg.policy.encoder != "mae" or not cfg.data.feature_cache:
+        return None
+    from unilact.data.features import shared_features
+
+    log.info("stage 2 reads precomputed %s features (no random-shift augmentation)", cfg.policy.mae_dir)
+    return shared_features(cache, model.image, cfg.policy.mae_dir, ["rgb"], progress=progress,
+                           device=setup_distributed()[2])
 
 
 def labelled_cache(lam_run: str | Path, dataset: str | Path, progress: bool) -> tuple[FrameCache, str]:
@@ -176,9 +189,11 @@ def pretrain(lam_run: str | Path, dataset: str | Path, out: str | Path, cfg: Con
         raise ConfigError(f"policy.task='multi' needs one input code for all targets; a {spec.mode!r} LAM has several")
     log.info("stage 2: %s LAM, targets %s (%s-task)", spec.mode, targets, cfg.policy.task)
     labels = label_names(spec, label_set)
-    train_set, val_set, train_eps, val_eps, eval_idx = policy_data(cache, cfg, "pretrain", ("video", "demo"), labels)
     torch.manual_seed(cfg.pretrain.seed)
     model = UniLACT(cfg.policy, spec, cache.actions.shape[1], cfg.data.action_chunk, targets)
+    features = policy_features(cache, model, cfg, progress)
+    train_set, val_set, train_eps, val_eps, eval_idx = policy_data(cache, cfg, "pretrain", ("video", "demo"), labels,
+                                                                   features)  # fmt: skip
     meta = {"stage": "pretrain", "lam": str(Path(lam_run).resolve()), "label_set": label_set,
             "dataset": str(dataset), "data": dataclasses.asdict(cfg.data), "resolution": cache.resolution,
             "train_episodes": train_eps, "val_episodes": val_eps}  # fmt: skip
