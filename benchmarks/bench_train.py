@@ -143,7 +143,7 @@ def feature_cache_rows(preset: str, b: int, steps: int) -> list[tuple[dict, dict
     rows = []
     for make in (stage1_frozen, stage2):
         plain = make(preset, b)
-        rows.append((bench(plain, steps, warmup=1), bench(with_features(plain), steps, warmup=1)))
+        rows.append((bench(plain, steps, 1, 1), bench(with_features(plain), steps, 1, 1)))
     return rows
 
 
@@ -195,11 +195,11 @@ def matmul_peak(n: int = 2048, reps: int = 5) -> float:
     return best
 
 
-def bench(stage: Stage, steps: int, warmup: int = 3) -> dict:
+def bench(stage: Stage, steps: int, warmup: int = 3, flop_steps: int = 3) -> dict:
     opt = configure_optimizer(stage.model, TrainConfig(), torch.device("cpu"))
     for step in range(warmup):  # k-means codebook init, text memo, allocator
         train_step(stage, opt, step)
-    flops = model_flops(stage, 3)
+    flops = model_flops(stage, flop_steps)
     times = []
     for step in range(steps):
         t0 = time.perf_counter()

@@ -190,8 +190,8 @@ def test_policy_predicts_a_single_demo_back(tmp_path, text_dir):
     """One demo episode, fine-tuned from scratch (no latents): its own frames give back its actions."""
     ep = demo_episode()
     dataset = write_dataset(tmp_path / "one", [ep])
-    cfg = stage_cfg(text_dir, steps=400)
-    cfg.finetune = dataclasses.replace(cfg.finetune, lr=3e-3, warmup_steps=10, eval_every=400)
+    cfg = stage_cfg(text_dir, steps=600)  # with the seeded text fixture: arm L1 0.14 at 400 steps, 0.023 at 600
+    cfg.finetune = dataclasses.replace(cfg.finetune, lr=3e-3, warmup_steps=10, eval_every=600)
     cfg.policy = dataclasses.replace(cfg.policy, gripper_weight=1.0)
     run = finetune(dataset, tmp_path / "ft", cfg, progress=False)
     policy = Policy.from_pretrained(run)
