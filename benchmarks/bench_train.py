@@ -71,10 +71,10 @@ def stage1(preset: str, b: int) -> Stage:
     return Stage("stage1 UniLARN", model, batch, lambda m, x, step: lam_step_loss(m, x, step)[0])
 
 
-def policy(preset: str) -> UniLACT:
+def policy(preset: str, overrides: tuple[str, ...] = ()) -> UniLACT:
     """The GPT policy of `preset` (random weights, the preset's frozen text encoder), train mode."""
     torch.manual_seed(0)
-    return policy_for_preset(load_config(preset)).train()
+    return policy_for_preset(load_config(preset, list(overrides))).train()
 
 
 def policy_batch(model: UniLACT, b: int) -> dict:
@@ -90,8 +90,8 @@ def policy_batch(model: UniLACT, b: int) -> dict:
     }
 
 
-def stage2(preset: str, b: int) -> Stage:
-    model = policy(preset)
+def stage2(preset: str, b: int, overrides: tuple[str, ...] = ()) -> Stage:
+    model = policy(preset, overrides)
 
     def loss(m, x, step):
         return latent_loss(m, x, LABELS, TARGETS[step % len(TARGETS)])[0]
@@ -141,8 +141,9 @@ def feature_cache_rows(preset: str, b: int, steps: int) -> list[tuple[dict, dict
     if cfg.lam.encoder != "mae" or cfg.policy.encoder != "mae":
         raise SystemExit(f"--feature-cache: preset {preset!r} has no frozen image encoder (encoder: mae)")
     rows = []
-    for make in (stage1_frozen, stage2):
-        plain = make(preset, b)
+    # Stage 2 with the packaged MiniLM text encoder: an unloaded T5 has no tokenizer, and text
+    # features are memoised in training anyway, so the text encoder does not enter the comparison.
+    for plain in (stage1_frozen(preset, b), stage2(preset, b, ("policy.text_encoder=minilm",))):
         rows.append((bench(plain, steps, 1, 1), bench(with_features(plain), steps, 1, 1)))
     return rows
 
