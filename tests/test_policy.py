@@ -190,8 +190,10 @@ def test_policy_predicts_a_single_demo_back(tmp_path, text_dir):
     """One demo episode, fine-tuned from scratch (no latents): its own frames give back its actions."""
     ep = demo_episode()
     dataset = write_dataset(tmp_path / "one", [ep])
-    cfg = stage_cfg(text_dir, steps=600)  # with the seeded text fixture: arm L1 0.14 at 400 steps, 0.023 at 600
-    cfg.finetune = dataclasses.replace(cfg.finetune, lr=3e-3, warmup_steps=10, eval_every=600)
+    # lr 1e-3: arm L1 0.024-0.031 over 3 text-fixture seeds and 1 or 2 threads; at 3e-3 the fit was
+    # chaotic (0.02-0.19 depending on the thread count's rounding)
+    cfg = stage_cfg(text_dir, steps=400)
+    cfg.finetune = dataclasses.replace(cfg.finetune, lr=1e-3, warmup_steps=10, eval_every=400)
     cfg.policy = dataclasses.replace(cfg.policy, gripper_weight=1.0)
     run = finetune(dataset, tmp_path / "ft", cfg, progress=False)
     policy = Policy.from_pretrained(run)
