@@ -65,7 +65,7 @@ class Stage:
 def stage1(preset: str, b: int) -> Stage:
     cfg = load_config(preset)
     torch.manual_seed(0)
-    model = UniLARN(cfg.lam)
+    model = UniLARN(cfg.lam, unloaded_ok=True)  # a frozen MAE gets random weights when lam.mae_dir is unset
     s = cfg.data.resolution
     batch = {"rgb": torch.randint(0, 256, (b, 2, 3, s, s), dtype=torch.uint8), "depth": torch.rand(b, 2, 1, s, s)}
     return Stage("stage1 UniLARN", model, batch, lambda m, x, step: lam_step_loss(m, x, step)[0])
@@ -125,16 +125,6 @@ def with_features(stage: Stage) -> Stage:
     return Stage(stage.name + " +cache", m, batch, stage.loss)
 
 
-def stage1_frozen(preset: str, b: int) -> Stage:
-    """Stage 1 with the preset's frozen MAE (random weights when lam.mae_dir is unset)."""
-    cfg = load_config(preset)
-    torch.manual_seed(0)
-    model = UniLARN(cfg.lam, unloaded_ok=True)
-    s = cfg.data.resolution
-    batch = {"rgb": torch.randint(0, 256, (b, 2, 3, s, s), dtype=torch.uint8), "depth": torch.rand(b, 2, 1, s, s)}
-    return Stage("stage1 UniLARN", model, batch, lambda m, x, step: lam_step_loss(m, x, step)[0])
-
-
 def feature_cache_rows(preset: str, b: int, steps: int) -> list[tuple[dict, dict]]:
     """(encoder every step, cached features) for stages 1 and 2 of a frozen-encoder preset."""
     cfg = load_config(preset)
@@ -143,7 +133,7 @@ def feature_cache_rows(preset: str, b: int, steps: int) -> list[tuple[dict, dict
     rows = []
     # Stage 2 with the packaged MiniLM text encoder: an unloaded T5 has no tokenizer, and text
     # features are memoised in training anyway, so the text encoder does not enter the comparison.
-    for plain in (stage1_frozen(preset, b), stage2(preset, b, ("policy.text_encoder=minilm",))):
+    for plain in (stage1(preset, b), stage2(preset, b, ("policy.text_encoder=minilm",))):
         rows.append((bench(plain, steps, 1, 1), bench(with_features(plain), steps, 1, 1)))
     return rows
 

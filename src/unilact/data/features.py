@@ -125,11 +125,13 @@ def shared_features(cache: FrameCache, encoder: torch.nn.Module, encoder_dir: st
     """`ensure_features` on rank 0 (on `device`) while the other ranks of a distributed run wait;
     then every rank opens the same memory-mapped set."""
     dist = torch.distributed.is_available() and torch.distributed.is_initialized()
-    if not dist or torch.distributed.get_rank() == 0:
-        ensure_features(cache, encoder, encoder_dir, modalities, invalid_fill, progress=progress, device=device)
+    rank0 = not dist or torch.distributed.get_rank() == 0
+    if rank0:
+        feats = ensure_features(cache, encoder, encoder_dir, modalities, invalid_fill, progress=progress, device=device)
     if dist:
         torch.distributed.barrier()
-    feats = load_features(cache, encoder_dir, modalities)
+    if not rank0:
+        feats = load_features(cache, encoder_dir, modalities)
     if feats is None:
         raise DatasetError(f"{cache.path}: frozen-encoder features of {encoder_dir} missing after computing them")
     return feats

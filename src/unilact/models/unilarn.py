@@ -198,9 +198,9 @@ class UniLARN(nn.Module):
         return out
 
     @torch.no_grad()
-    def encode(self, o_t: dict, o_h: dict, feats: dict | None = None) -> dict:
+    def encode(self, o_t: dict, o_h: dict) -> dict:
         """Code indices {name: (B, N)} for labelling; no codebook updates (eval mode)."""
-        return self.quantise(o_t, o_h, feats)[1]
+        return self.quantise(o_t, o_h)[1]
 
     def trainable_state_dict(self) -> dict:
         """State dict without frozen encoders (they are reloaded from their own directory)."""
