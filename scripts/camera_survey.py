@@ -1,7 +1,7 @@
 """Render the first and last frame of one expert episode per MT10 task from several cameras side by
 side (docs/camera_views.png), the picture behind the choice in docs/camera.md.
 
-    .venv/bin/python scripts/camera_survey.py [--cameras workspace,corner4,corner] [--size 128] [--out docs/camera_views.png]
+    .venv/bin/python scripts/camera_survey.py [--cameras near,workspace,corner4] [--size 128] [--out docs/camera_views.png]
 """
 
 from __future__ import annotations
@@ -32,7 +32,7 @@ def episode_frames(task: str, camera: str, size: int, seed: int = 7) -> tuple[np
 
 def main() -> None:
     p = argparse.ArgumentParser()
-    p.add_argument("--cameras", default="workspace,corner4,corner")
+    p.add_argument("--cameras", default="near,workspace,corner4")
     p.add_argument("--size", type=int, default=128)
     p.add_argument("--out", default="docs/camera_views.png")
     args = p.parse_args()

@@ -43,8 +43,12 @@ def inputs(b=3, seed=0):
     return rgb, texts, torch.randint(0, 16, (b, 4), generator=g)
 
 
-def test_kv_cache_decoding_matches_full_recompute(text_dir):
-    model = tiny_model(text_dir)
+HEADS = [{}, {"action_skip": True}, {"action_skip": True, "action_context": "latents"}]
+
+
+@pytest.mark.parametrize("head", HEADS)
+def test_kv_cache_decoding_matches_full_recompute(text_dir, head):
+    model = tiny_model(text_dir, **head)
     rgb, texts, _ = inputs()
     cached, full = model.generate(rgb, texts, use_cache=True), model.generate(rgb, texts, use_cache=False)
     assert torch.equal(cached["codes"], full["codes"])
@@ -67,8 +71,9 @@ def test_latent_prediction_is_causal(text_dir):
     assert not torch.allclose(a[:, 3], b[:, 3])
 
 
-def test_blocked_action_queries_ignore_the_latents_and_skip_mode_equals_blocking(text_dir):
-    model = tiny_model(text_dir)
+@pytest.mark.parametrize("head", HEADS)
+def test_blocked_action_queries_ignore_the_latents_and_skip_mode_equals_blocking(text_dir, head):
+    model = tiny_model(text_dir, **head)
     rgb, texts, codes = inputs()
     other = (codes + 7) % 16
     block = torch.ones(3, dtype=torch.bool)
@@ -80,8 +85,34 @@ def test_blocked_action_queries_ignore_the_latents_and_skip_mode_equals_blocking
     torch.testing.assert_close(model.generate(rgb, texts, decode=False)["arm"], blocked[0], rtol=1e-5, atol=1e-6)
 
 
-def test_text_padding_is_never_attended(text_dir):
-    model = tiny_model(text_dir)
+def test_action_skip_route_reads_the_image_and_text_past_the_transformer(text_dir):
+    rgb, texts, _ = inputs()
+    other = torch.flip(rgb, dims=[-1])
+    for skip in (False, True):
+        model = tiny_model(text_dir, action_skip=skip, encoder="conv", conv_channels=[8, 8], keypoints=4)
+        model.gpt.forward = lambda x, **kw: torch.zeros_like(x)  # cut the transformer's route
+        a, b = (model.generate(x, texts, decode=False)["arm"] for x in (rgb, other))
+        c = model.generate(rgb, ["close the window"] * 3, decode=False)["arm"]
+        assert torch.equal(a, b) != skip and torch.equal(a, c) != skip  # exact: no other route exists
+
+
+@pytest.mark.parametrize("context", ["all", "latents"])
+def test_action_context_latents_hides_the_prefix_from_the_action_queries(text_dir, context):
+    model = tiny_model(text_dir, action_skip=True, action_context=context)
+    torch.nn.init.zeros_(model.skip_proj.weight)  # cut the skip route: o_t can only arrive through attention
+    rgb, texts, codes = inputs()
+    other = torch.flip(rgb, dims=[-1])
+    block = torch.ones(3, dtype=torch.bool)  # latents hidden too: with `latents` nothing but the queries is seen
+    for run in (lambda x: model.generate(x, texts, decode=False), lambda x: model(x, texts, "u", codes, True, block)):
+        assert torch.equal(run(rgb)["arm"], run(other)["arm"]) == (context == "latents")
+    # (with the latents visible, o_t still reaches the queries through the latent tokens' own attention)
+    with pytest.raises(ConfigError, match="action_skip"):
+        tiny_policy_cfg(text_dir, action_context="latents")
+
+
+@pytest.mark.parametrize("head", HEADS)
+def test_text_padding_is_never_attended(text_dir, head):
+    model = tiny_model(text_dir, **head)
     rgb, _, codes = inputs(b=1)
     short = model(rgb, ["push"], "u", codes, True)["arm"]
     model.text._memo["push"] = model.text._memo["push"].clone()  # same sentence, pad rows filled with junk:

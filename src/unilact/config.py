@@ -41,7 +41,8 @@ class CollectConfig:
     What is recorded:
         tasks: task names, `mt10`, or both (`[mt10, hammer-v3]`).
         episodes_per_task: successful episodes to keep per task.
-        camera: `workspace` (ours, see docs/camera.md) or a built-in Meta-World camera.
+        camera: `near` (the cpu preset) or `workspace` (our free cameras, docs/camera.md) or a
+            built-in Meta-World camera.
         resolution: square frame size in pixels, 16-1024.
         max_steps: step limit of one attempt; an attempt that has not succeeded by then is dropped.
         post_success_steps: expert steps still recorded after the success flag first rises, so the
@@ -351,6 +352,14 @@ class PolicyConfig:
         finetune_targets: latent targets kept during fine-tuning (paper: u; [] = actions only).
         latent_mask_prob: probability that a sample's action queries cannot see the latent tokens,
             so the policy can also act without decoding latents (Moto: 0.5).
+        action_skip: the action MLP also reads the prefix directly (the plain BC's route): the
+            encoded visual tokens, flattened, and the mean instruction token go through one linear
+            layer to a vector joined to every action query's output (docs/policy.md). False = the
+            action queries' outputs only (the paper's head).
+        action_context: what the action queries attend to: `all` (text, o_t and the latents; the
+            paper) or `latents` (the latent segment only: o_t and the text reach the actions through
+            the skip route alone, so a policy without latents is exactly a plain BC; needs
+            action_skip; docs/policy.md).
         mlp_hidden: hidden width of the 2-layer action MLP; gripper_dim: index of the binary
             gripper action (-1 = last; None = no gripper); arm_weight, gripper_weight, latent_weight:
             loss weights.
@@ -378,6 +387,8 @@ class PolicyConfig:
     targets: list[str] = field(default_factory=lambda: ["u", "r", "d"])
     finetune_targets: list[str] = field(default_factory=lambda: ["u"])
     latent_mask_prob: float = 0.5
+    action_skip: bool = False
+    action_context: str = "all"
     mlp_hidden: int = 256
     gripper_dim: int | None = -1
     arm_weight: float = 1.0
@@ -408,6 +419,11 @@ class PolicyConfig:
                 raise ConfigError(f"policy.{key}={getattr(self, key)}: {bad} not among u, r, d")
         if not self.targets:
             raise ConfigError("policy.targets is empty; stage 2 needs at least one target modality")
+        if self.action_context not in ("all", "latents"):
+            raise ConfigError(f"policy.action_context={self.action_context!r} must be 'all' or 'latents'")
+        if self.action_context == "latents" and not self.action_skip:
+            raise ConfigError("policy.action_context='latents' hides o_t and the text from the action queries; "
+                              "it needs policy.action_skip=true to see them at all")  # fmt: skip
         if not 0.0 <= self.latent_mask_prob <= 1.0 or not 0.0 <= self.dropout < 1.0:
             raise ConfigError(
                 f"policy.latent_mask_prob={self.latent_mask_prob} must be in [0, 1] and dropout={self.dropout} in [0, 1)"

@@ -8,7 +8,9 @@ One sample is the token sequence
 through a causal transformer. The output at BOS_m predicts z^m_1 and the output at E(z_i) predicts
 z^m_{i+1}, for the target modality m the BOS asks for; the latent inputs are the LAM's unified
 codes (or, for RGB-/depth-only LAMs, their own codes). Action queries read the sequence and give a
-chunk of k actions through a 2-layer MLP and two heads (arm deltas, gripper logit). A sample's
+chunk of k actions through a 2-layer MLP and two heads (arm deltas, gripper logit); with
+`policy.action_skip` the MLP also reads the prefix's tokens directly, flattened (a plain BC's route
+beside the transformer's). A sample's
 action queries can be blocked from the latent segment, which is how the policy also acts without
 decoding latents; since no position embedding is global, leaving the latent segment out at
 inference is exactly the blocked case.
@@ -113,7 +115,10 @@ class UniLACT(nn.Module):
         self.action_queries = nn.Parameter(torch.zeros(1, chunk, w))
         self.gpt = Transformer(w, cfg.depth, cfg.heads, cfg.dropout)
         h = cfg.mlp_hidden
-        self.action_mlp = nn.Sequential(nn.Linear(w, h), nn.GELU(), nn.Linear(h, h), nn.GELU())
+        # skip route: [mean text token | V visual tokens] (B, (1 + V) W) -> (B, h), joined to each query
+        self.skip_proj = nn.Linear((1 + self.n_visual) * w, h) if cfg.action_skip else None
+        self.action_mlp = nn.Sequential(nn.Linear(w + (h if cfg.action_skip else 0), h), nn.GELU(),
+                                        nn.Linear(h, h), nn.GELU())  # fmt: skip
         self.gripper_dim = None if cfg.gripper_dim is None else cfg.gripper_dim % action_dim
         self.arm_head = nn.Linear(h, action_dim - (self.gripper_dim is not None))
         self.gripper_head = nn.Linear(h, 1) if self.gripper_dim is not None else None
@@ -127,7 +132,7 @@ class UniLACT(nn.Module):
             nn.init.normal_(p, std=0.02)
         # The action MLP and heads keep PyTorch's fan-in init: with GPT-2's N(0, 0.02) two stacked
         # small layers start ~1e-3 in scale and take hundreds of steps to reach unit-scale actions.
-        for layer in (*self.action_mlp, self.arm_head, self.gripper_head):
+        for layer in (*self.action_mlp, self.arm_head, self.gripper_head, self.skip_proj):
             if isinstance(layer, nn.Linear):
                 layer.reset_parameters()
 
@@ -153,6 +158,15 @@ class UniLACT(nn.Module):
         vis = self.visual_proj(vis) + self.visual_pos
         valid = torch.cat([text_mask, torch.ones(vis.shape[:2], dtype=torch.bool, device=vis.device)], dim=1)
         return torch.cat([text, vis], dim=1), valid
+
+    def skip(self, x: torch.Tensor, valid: torch.Tensor) -> torch.Tensor | None:
+        """Prefix tokens (B, Lt + V, W) -> the action MLP's direct view of them (B, h), or None."""
+        if self.skip_proj is None:
+            return None
+        n_text = x.shape[1] - self.n_visual
+        m = valid[:, :n_text, None].to(x.dtype)
+        text = (x[:, :n_text] * m).sum(1) / m.sum(1).clamp(min=1)  # (B, W)
+        return F.gelu(self.skip_proj(torch.cat([text, x[:, n_text:].flatten(1)], 1)))
 
     def latent_tokens(self, bos: str, codes: torch.Tensor | None, code: str) -> torch.Tensor:
         """[BOS_bos, E(codes_1..codes_n)] + slot positions: (B, 1 + n, W); codes (B, n) of `code`."""
@@ -185,6 +199,7 @@ class UniLACT(nn.Module):
         feats: precomputed frozen-encoder features of rgb (see `prefix`).
         -> logits {target: (B, N, K)}, arm (B, k, n_arm) normalised, gripper (B, k) logits."""
         x, valid = self.prefix(rgb, texts, feats)
+        skip = self.skip(x, valid) if with_actions else None
         b, n_prefix = x.shape[:2]
         parts, n_lat = [x], 0
         if target is not None:
@@ -201,13 +216,18 @@ class UniLACT(nn.Module):
         mask = torch.ones(t, t, dtype=torch.bool, device=x.device).tril()[None, None]  # (1, 1, T, T) causal
         keys = torch.cat([valid, torch.ones(b, t - n_prefix, dtype=torch.bool, device=x.device)], dim=1)
         mask = mask & keys[:, None, None, :]
-        if with_actions and n_lat and block_latents is not None:
+        if with_actions:
             rows = torch.zeros(t, dtype=torch.bool, device=x.device)
             rows[n_prefix + n_lat :] = True
-            cols = torch.zeros(t, dtype=torch.bool, device=x.device)
-            cols[n_prefix : n_prefix + n_lat] = True
-            hide = rows[:, None] & cols[None, :] & block_latents.view(b, 1, 1, 1)  # (B, 1, T, T)
-            mask = mask & ~hide
+            if self.cfg.action_context == "latents":  # queries see the latent segment and themselves only
+                cols = torch.zeros(t, dtype=torch.bool, device=x.device)
+                cols[:n_prefix] = True
+                mask = mask & ~(rows[:, None] & cols[None, :])
+            if n_lat and block_latents is not None:
+                cols = torch.zeros(t, dtype=torch.bool, device=x.device)
+                cols[n_prefix : n_prefix + n_lat] = True
+                hide = rows[:, None] & cols[None, :] & block_latents.view(b, 1, 1, 1)  # (B, 1, T, T)
+                mask = mask & ~hide
         h = self.gpt(x, mask=mask)
         out = {}
         if target is not None:
@@ -215,11 +235,14 @@ class UniLACT(nn.Module):
             heads = self.targets if target == MULTI else [target]
             out["logits"] = {m: self.heads[m](slots) for m in heads}
         if with_actions:
-            out.update(self.action_out(h[:, -self.chunk :]))
+            out.update(self.action_out(h[:, -self.chunk :], skip))
         return out
 
-    def action_out(self, h: torch.Tensor) -> dict:
-        """(B, k, W) action-query outputs -> arm (B, k, n_arm) normalised, gripper (B, k) logits."""
+    def action_out(self, h: torch.Tensor, skip: torch.Tensor | None = None) -> dict:
+        """(B, k, W) action-query outputs [+ (B, h) skip features] -> arm (B, k, n_arm) normalised,
+        gripper (B, k) logits."""
+        if skip is not None:
+            h = torch.cat([h, skip[:, None].expand(-1, h.shape[1], -1)], -1)
         f = self.action_mlp(h)
         out = {"arm": self.arm_head(f)}
         if self.gripper_head is not None:
@@ -234,10 +257,11 @@ class UniLACT(nn.Module):
 
         -> arm (B, k, n_arm) normalised, gripper (B, k) logits, codes (B, N) when decoded."""
         x, valid = self.prefix(rgb, texts)
-        b = len(x)
+        b, skip = len(x), self.skip(x, valid)
         queries = self.action_queries.expand(b, -1, -1)
+        hide = self.chunk if self.cfg.action_context == "latents" else 0  # query rows that cannot see the prefix
         if not decode or self.latent is None:
-            return self.action_out(self._run(torch.cat([x, queries], 1), valid, None)[:, -self.chunk :])
+            return self.action_out(self._run(torch.cat([x, queries], 1), valid, None, hide)[:, -self.chunk :], skip)
         m = self.latent.primary
         bos, code = self.start_token(m), self.input_code(m)
         codes = torch.zeros(b, 0, dtype=torch.long, device=x.device)
@@ -246,7 +270,7 @@ class UniLACT(nn.Module):
                 h = self._run(torch.cat([x, self.latent_tokens(bos, codes, code)], 1), valid, None)
                 codes = torch.cat([codes, self.heads[m](h[:, -1]).argmax(-1, keepdim=True)], 1)
             seq = torch.cat([x, self.latent_tokens(bos, codes, code), queries], 1)
-            return {**self.action_out(self._run(seq, valid, None)[:, -self.chunk :]), "codes": codes}
+            return {**self.action_out(self._run(seq, valid, None, hide)[:, -self.chunk :], skip), "codes": codes}
         cache = KVCache()
         h = self._run(torch.cat([x, self.latent_tokens(bos, None, code).expand(b, -1, -1)], 1), valid, cache)
         for i in range(1, self.latent.queries + 1):
@@ -255,20 +279,25 @@ class UniLACT(nn.Module):
             step = self.code_embed[code](nxt) + self.latent_pos[:, i : i + 1]
             if i == self.latent.queries:
                 step = torch.cat([step, queries], 1)  # last latent + the action queries together
-            h = self._run(step, valid, cache)
-        return {**self.action_out(h[:, -self.chunk :]), "codes": codes}
+            h = self._run(step, valid, cache, hide if i == self.latent.queries else 0)
+        return {**self.action_out(h[:, -self.chunk :], skip), "codes": codes}
 
-    def _run(self, x: torch.Tensor, valid: torch.Tensor, cache: KVCache | None) -> torch.Tensor:
-        """Causal pass over new tokens x (B, T, W) after `cache`'s; `valid` masks the text padding."""
+    def _run(self, x: torch.Tensor, valid: torch.Tensor, cache: KVCache | None, hide_prefix: int = 0) -> torch.Tensor:
+        """Causal pass over new tokens x (B, T, W) after `cache`'s; `valid` masks the text padding;
+        the last `hide_prefix` new tokens (action queries) cannot see the prefix (action_context)."""
         b, t = x.shape[:2]
         past = cache.length if cache is not None else 0
-        if t == 1 and bool(valid.all()):
+        if t == 1 and bool(valid.all()) and not hide_prefix:
             return self.gpt(x, cache=cache)  # one new token, nothing to hide: no mask at all
         total = past + t
         keys = torch.ones(b, total, dtype=torch.bool, device=x.device)
         keys[:, : valid.shape[1]] = valid
         mask = torch.ones(t, total, dtype=torch.bool, device=x.device).tril(diagonal=past)[None, None]
-        return self.gpt(x, mask=mask & keys[:, None, None, :], cache=cache)
+        mask = mask & keys[:, None, None, :]
+        if hide_prefix:
+            mask = mask.clone()
+            mask[..., t - hide_prefix :, : valid.shape[1]] = False
+        return self.gpt(x, mask=mask, cache=cache)
 
     def actions(self, out: dict) -> torch.Tensor:
         """Model outputs -> actions (B, k, A) in the dataset's units; gripper as -1 / +1."""

@@ -51,6 +51,8 @@ class CameraView:
 # door handles in frame. Free cameras use the model's global fovy (45 degrees).
 VIEWS = {
     "workspace": CameraView(lookat=(0.0, 0.68, 0.12), distance=1.25, azimuth=150.0, elevation=-32.0),
+    # The spec's pose itself (0.85, 0.35, 0.6) -> (0, 0.7, 0.1): 0.2 m closer, objects ~1.4x larger.
+    "near": CameraView(lookat=(0.0, 0.7, 0.1), distance=1.046, azimuth=157.6, elevation=-28.6),
 }
 # Built-in fixed cameras that render upside-down and need a 180 degree turn.
 _FLIPPED = {"corner", "corner2", "corner3", "corner4"}
