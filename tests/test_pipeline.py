@@ -48,7 +48,7 @@ def test_default_pipeline_has_every_stage_and_the_baselines(tmp_path):
     for variant in ("unilact", "rgb"):
         assert [f"train-lam-{variant}", f"label-{variant}", f"pretrain-{variant}", f"finetune-{variant}",
                 f"eval-{variant}"] == [n for n in names if n.endswith(f"-{variant}")]  # fmt: skip
-    assert names[-3:-1] == ["finetune-none", "eval-none"]
+    assert names[-5:-1] == ["finetune-none", "eval-none", "finetune-none-ft", "eval-none-ft"]
 
 
 # ---------------------------------------------------------------- the evaluation protocol of a policy
@@ -142,5 +142,6 @@ def test_the_no_latent_baseline_gets_the_same_total_optimiser_steps(tmp_path, mo
             if name.startswith("finetune-"):
                 fn()
     assert steps[str(tmp_path / "p" / "finetune-none")] == 50 and steps[str(tmp_path / "p" / "finetune-unilact")] == 20
+    assert steps[str(tmp_path / "p" / "finetune-none-ft")] == 20  # the no-latent row at the same action steps
     assert steps[str(tmp_path / "a" / "runs" / "none-s0" / "finetune")] == 50
     assert steps[str(tmp_path / "a" / "runs" / "rgb-s0" / "finetune")] == 20

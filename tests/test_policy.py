@@ -43,7 +43,7 @@ def inputs(b=3, seed=0):
     return rgb, texts, torch.randint(0, 16, (b, 4), generator=g)
 
 
-HEADS = [{}, {"action_skip": True}, {"action_skip": True, "action_context": "latents"}]
+HEADS = [{}, {"action_skip": True}] + [{"action_skip": True, "action_context": c} for c in ("latents", "codes")]
 
 
 @pytest.mark.parametrize("head", HEADS)
@@ -96,7 +96,7 @@ def test_action_skip_route_reads_the_image_and_text_past_the_transformer(text_di
         assert torch.equal(a, b) != skip and torch.equal(a, c) != skip  # exact: no other route exists
 
 
-@pytest.mark.parametrize("context", ["all", "latents"])
+@pytest.mark.parametrize("context", ["all", "latents", "codes"])
 def test_action_context_latents_hides_the_prefix_from_the_action_queries(text_dir, context):
     model = tiny_model(text_dir, action_skip=True, action_context=context)
     torch.nn.init.zeros_(model.skip_proj.weight)  # cut the skip route: o_t can only arrive through attention
@@ -104,10 +104,25 @@ def test_action_context_latents_hides_the_prefix_from_the_action_queries(text_di
     other = torch.flip(rgb, dims=[-1])
     block = torch.ones(3, dtype=torch.bool)  # latents hidden too: with `latents` nothing but the queries is seen
     for run in (lambda x: model.generate(x, texts, decode=False), lambda x: model(x, texts, "u", codes, True, block)):
-        assert torch.equal(run(rgb)["arm"], run(other)["arm"]) == (context == "latents")
+        assert torch.equal(run(rgb)["arm"], run(other)["arm"]) == (context != "all")
     # (with the latents visible, o_t still reaches the queries through the latent tokens' own attention)
     with pytest.raises(ConfigError, match="action_skip"):
         tiny_policy_cfg(text_dir, action_context="latents")
+
+
+@pytest.mark.parametrize("source", ["labels", "predicted"])
+def test_plan_codes_come_from_the_labels_or_the_gpts_own_predictions(text_dir, source):
+    model = tiny_model(text_dir, action_skip=True, action_context="codes", plan_source=source)
+    rgb, texts, codes = inputs()
+    last = codes.clone()
+    last[:, -1] = (last[:, -1] + 3) % 16  # z_N: in the labels' plan, but no slot's prediction depends on it
+    free = torch.zeros(3, dtype=torch.bool)
+    a, b = (model(rgb, texts, "u", c, True, free)["arm"] for c in (codes, last))
+    assert torch.equal(a, b) == (source == "predicted")
+    if source == "predicted":  # acting teacher-forced on its own greedy codes = acting after decoding them
+        dec = model.generate(rgb, texts)
+        tf = model(rgb, texts, "u", dec["codes"], True, free)
+        torch.testing.assert_close(tf["arm"], dec["arm"], rtol=1e-5, atol=1e-6)
 
 
 @pytest.mark.parametrize("head", HEADS)

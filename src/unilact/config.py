@@ -357,9 +357,14 @@ class PolicyConfig:
             layer to a vector joined to every action query's output (docs/policy.md). False = the
             action queries' outputs only (the paper's head).
         action_context: what the action queries attend to: `all` (text, o_t and the latents; the
-            paper) or `latents` (the latent segment only: o_t and the text reach the actions through
-            the skip route alone, so a policy without latents is exactly a plain BC; needs
-            action_skip; docs/policy.md).
+            paper), `latents` (the latent segment only: o_t and the text reach the actions through
+            the skip route alone, so a policy without latents is exactly a plain BC) or `codes`
+            (nothing: the decoded latent codes' embeddings join the skip route instead, so the
+            actions read o_t, the text and the plan's codes, never the transformer's hidden
+            states). `latents` and `codes` need action_skip; docs/policy.md.
+        plan_source: with `codes`, which codes the action head is trained on: `labels` (the LAM's
+            codes of the true o_t+H) or `predicted` (the GPT's own argmax at each slot, teacher-forced
+            — what it will see at inference).
         mlp_hidden: hidden width of the 2-layer action MLP; gripper_dim: index of the binary
             gripper action (-1 = last; None = no gripper); arm_weight, gripper_weight, latent_weight:
             loss weights.
@@ -389,6 +394,7 @@ class PolicyConfig:
     latent_mask_prob: float = 0.5
     action_skip: bool = False
     action_context: str = "all"
+    plan_source: str = "labels"
     mlp_hidden: int = 256
     gripper_dim: int | None = -1
     arm_weight: float = 1.0
@@ -419,10 +425,12 @@ class PolicyConfig:
                 raise ConfigError(f"policy.{key}={getattr(self, key)}: {bad} not among u, r, d")
         if not self.targets:
             raise ConfigError("policy.targets is empty; stage 2 needs at least one target modality")
-        if self.action_context not in ("all", "latents"):
-            raise ConfigError(f"policy.action_context={self.action_context!r} must be 'all' or 'latents'")
-        if self.action_context == "latents" and not self.action_skip:
-            raise ConfigError("policy.action_context='latents' hides o_t and the text from the action queries; "
+        if self.action_context not in ("all", "latents", "codes"):
+            raise ConfigError(f"policy.action_context={self.action_context!r} must be 'all', 'latents' or 'codes'")
+        if self.plan_source not in ("labels", "predicted"):
+            raise ConfigError(f"policy.plan_source={self.plan_source!r} must be 'labels' or 'predicted'")
+        if self.action_context != "all" and not self.action_skip:
+            raise ConfigError(f"policy.action_context={self.action_context!r} hides o_t and the text from the action queries; "
                               "it needs policy.action_skip=true to see them at all")  # fmt: skip
         if not 0.0 <= self.latent_mask_prob <= 1.0 or not 0.0 <= self.dropout < 1.0:
             raise ConfigError(
@@ -444,8 +452,11 @@ class EvalConfig:
     paraphrase used in the data) or `held_out` (paraphrases never seen in training); decode:
     decode latents before acting (False: skip them); seed: base seed of the evaluation layouts.
     baselines (pipeline only): extra policies trained and evaluated beside UniLACT on the same data
-    and seeds: `rgb` (a Moto-style RGB-only LAM, pretrained and fine-tuned the same way) and
-    `none` (fine-tuned from scratch without latents).
+    and seeds: `rgb` (a Moto-style RGB-only LAM, pretrained and fine-tuned the same way), `none`
+    (fine-tuned from scratch without latents for pretrain.steps + finetune.steps: the same total
+    optimiser steps) and `none-ft` (the same for finetune.steps only: the same action-supervised
+    steps as the pretrained variants). Both `none` rows because the held-out action error is still
+    falling at these budgets, so either choice alone favours one side (docs/policy.md).
     """
 
     tasks: list[str] = field(default_factory=lambda: ["mt10"])
@@ -458,7 +469,7 @@ class EvalConfig:
     instructions: str = "train"
     decode: bool = True
     seed: int = 0
-    baselines: list[str] = field(default_factory=lambda: ["rgb", "none"])
+    baselines: list[str] = field(default_factory=lambda: ["rgb", "none", "none-ft"])
 
     @property
     def comparison_episodes(self) -> int:
@@ -473,9 +484,9 @@ class EvalConfig:
             )
         if self.instructions not in ("train", "held_out"):
             raise ConfigError(f"eval.instructions={self.instructions!r} must be 'train' or 'held_out'")
-        bad = [b for b in self.baselines if b not in ("rgb", "none")]
+        bad = [b for b in self.baselines if b not in ("rgb", "none", "none-ft")]
         if bad:
-            raise ConfigError(f"eval.baselines={self.baselines}: {bad} not among rgb, none")
+            raise ConfigError(f"eval.baselines={self.baselines}: {bad} not among rgb, none, none-ft")
 
 
 @dataclass

@@ -149,6 +149,10 @@ def build_pipeline(out: str | Path, cfg: Config, progress: bool = True) -> Pipel
         ft = out / "finetune-none"
         p.add("finetune-none", lambda: finetune(data, ft, no_latent_cfg(cfg), progress=progress))
         p.add("eval-none", lambda: run_eval(ft, "eval-none"))
+    if "none-ft" in ev.baselines:  # the same action-supervised steps as the pretrained variants
+        ft_short = out / "finetune-none-ft"
+        p.add("finetune-none-ft", lambda: finetune(data, ft_short, cfg, progress=progress))
+        p.add("eval-none-ft", lambda: run_eval(ft_short, "eval-none-ft"))
     p.add("report", lambda: write_pipeline_report(out, cfg))
     return p
 
@@ -174,7 +178,8 @@ def write_pipeline_report(out: Path, cfg: Config) -> Path:
              f"{cfg.data.holdout:.0%} of each task's demo and video episodes are held out of every stage.",
              f"- Optimiser steps: {cfg.pretrain.steps} of latent pretraining + {cfg.finetune.steps} of fine-tuning "
              f"for the pretrained variants; {cfg.pretrain.steps + cfg.finetune.steps} of fine-tuning for the "
-             "no-latent baseline (the same total); every variant fine-tunes on the same frames.",
+             f"no-latent baseline (the same total) and, as `none-ft`, {cfg.finetune.steps} (the same action "
+             "steps); every variant fine-tunes on the same frames.",
              f"- Evaluation: {_episodes_note(cfg)} on layout seeds disjoint from collection, the same layouts "
              f"for every policy (paired), {cfg.eval.max_steps}-step limit, success = the env's success flag; "
              f"instructions: {cfg.eval.instructions}.",
@@ -186,8 +191,9 @@ def write_pipeline_report(out: Path, cfg: Config) -> Path:
             results[name] = json.loads(path.read_text())
     if results:
         lines += ["## Success rates (%)", "", "| policy | seen | unseen | overall |", "|---|---|---|---|"]
+        total, ft = cfg.pretrain.steps + cfg.finetune.steps, cfg.finetune.steps
         label = {"unilact": f"UniLACT ({cfg.lam.mode} latents)", "rgb": "RGB-only latents (Moto-style)",
-                 "none": "no latent pretraining"}  # fmt: skip
+                 "none": f"no latent pretraining ({total:,} steps)", "none-ft": f"no latent pretraining ({ft:,} steps)"}  # fmt: skip
         for name, r in results.items():
             lines.append(f"| {label[name]} | {_pct(r['seen'])} | {_pct(r['unseen'])} | {_pct(r['overall'])} |")
         lines.append("")
@@ -199,8 +205,9 @@ def write_pipeline_report(out: Path, cfg: Config) -> Path:
         for stage in (f"lam-{name}/lam_report.md", f"pretrain-{name}/report.md", f"finetune-{name}/report.md"):
             if (out / stage).is_file():
                 lines.append(f"- [{stage}]({stage})")
-    if (out / "finetune-none/report.md").is_file():
-        lines.append("- [finetune-none/report.md](finetune-none/report.md)")
+    for name in ("none", "none-ft"):
+        if (out / f"finetune-{name}/report.md").is_file():
+            lines.append(f"- [finetune-{name}/report.md](finetune-{name}/report.md)")
     lines += ["", "## Stage times (min)", "", "| stage | minutes |", "|---|---|"]
     lines += [f"| {k} | {v / 60:.1f} |" for k, v in seconds.items()]
     path = out / "report.md"
@@ -208,7 +215,7 @@ def write_pipeline_report(out: Path, cfg: Config) -> Path:
     return path
 
 
-PAIRS = (("unilact", "rgb"), ("unilact", "none"), ("rgb", "none"))
+PAIRS = (("unilact", "rgb"), ("unilact", "none"), ("rgb", "none"), ("unilact", "none-ft"), ("rgb", "none-ft"))
 
 
 def paired_table(results: dict[str, dict], label: dict[str, str]) -> list[str]:

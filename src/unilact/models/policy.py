@@ -115,8 +115,11 @@ class UniLACT(nn.Module):
         self.action_queries = nn.Parameter(torch.zeros(1, chunk, w))
         self.gpt = Transformer(w, cfg.depth, cfg.heads, cfg.dropout)
         h = cfg.mlp_hidden
-        # skip route: [mean text token | V visual tokens] (B, (1 + V) W) -> (B, h), joined to each query
-        self.skip_proj = nn.Linear((1 + self.n_visual) * w, h) if cfg.action_skip else None
+        # skip route: [mean text token | V visual tokens (| N code embeddings)] (B, (1 + V [+ N]) W) -> (B, h),
+        # joined to each query; the codes part only with action_context=codes (zeros when latents are hidden)
+        self.plan_codes = cfg.action_context == "codes" and latent is not None
+        n_skip = 1 + self.n_visual + (latent.queries if self.plan_codes else 0)
+        self.skip_proj = nn.Linear(n_skip * w, h) if cfg.action_skip else None
         self.action_mlp = nn.Sequential(nn.Linear(w + (h if cfg.action_skip else 0), h), nn.GELU(),
                                         nn.Linear(h, h), nn.GELU())  # fmt: skip
         self.gripper_dim = None if cfg.gripper_dim is None else cfg.gripper_dim % action_dim
@@ -159,14 +162,23 @@ class UniLACT(nn.Module):
         valid = torch.cat([text_mask, torch.ones(vis.shape[:2], dtype=torch.bool, device=vis.device)], dim=1)
         return torch.cat([text, vis], dim=1), valid
 
-    def skip(self, x: torch.Tensor, valid: torch.Tensor) -> torch.Tensor | None:
-        """Prefix tokens (B, Lt + V, W) -> the action MLP's direct view of them (B, h), or None."""
+    def skip(self, x: torch.Tensor, valid: torch.Tensor, plan: torch.Tensor | None = None) -> torch.Tensor | None:
+        """Prefix tokens (B, Lt + V, W) [+ the plan's code embeddings (B, N, W), action_context=codes;
+        None = no plan, zeros] -> the action MLP's direct view of them (B, h), or None."""
         if self.skip_proj is None:
             return None
         n_text = x.shape[1] - self.n_visual
         m = valid[:, :n_text, None].to(x.dtype)
         text = (x[:, :n_text] * m).sum(1) / m.sum(1).clamp(min=1)  # (B, W)
-        return F.gelu(self.skip_proj(torch.cat([text, x[:, n_text:].flatten(1)], 1)))
+        parts = [text, x[:, n_text:].flatten(1)]
+        if self.plan_codes:
+            parts.append(x.new_zeros(len(x), self.latent.queries * x.shape[-1]) if plan is None else plan.flatten(1))
+        return F.gelu(self.skip_proj(torch.cat(parts, 1)))
+
+    def plan(self, codes: torch.Tensor, code: str, hidden: torch.Tensor | None = None) -> torch.Tensor:
+        """(B, N) codes -> (B, N, W) embeddings for the skip route; rows of `hidden` (B,) zeroed."""
+        e = self.code_embed[code](codes)
+        return e if hidden is None else e * (~hidden).to(e.dtype)[:, None, None]
 
     def latent_tokens(self, bos: str, codes: torch.Tensor | None, code: str) -> torch.Tensor:
         """[BOS_bos, E(codes_1..codes_n)] + slot positions: (B, 1 + n, W); codes (B, n) of `code`."""
@@ -199,19 +211,20 @@ class UniLACT(nn.Module):
         feats: precomputed frozen-encoder features of rgb (see `prefix`).
         -> logits {target: (B, N, K)}, arm (B, k, n_arm) normalised, gripper (B, k) logits."""
         x, valid = self.prefix(rgb, texts, feats)
-        skip = self.skip(x, valid) if with_actions else None
         b, n_prefix = x.shape[:2]
-        parts, n_lat = [x], 0
+        parts, n_lat, plan = [x], 0, None
         if target is not None:
             n = self.latent.queries
             fed = codes_in if with_actions else codes_in[:, : n - 1]
             code = self.input_code(self.targets[0] if target == MULTI else target)
+            if with_actions and self.plan_codes and self.cfg.plan_source == "labels":
+                plan = self.plan(codes_in, code, block_latents)
             lat = self.latent_tokens(self.start_token(target), fed, code)
             parts.append(lat)
             n_lat = lat.shape[1]
         if with_actions:
             parts.append(self.action_queries.expand(b, -1, -1))
-        x = torch.cat(parts, dim=1)
+        x_prefix, x = x, torch.cat(parts, dim=1)
         t = x.shape[1]
         mask = torch.ones(t, t, dtype=torch.bool, device=x.device).tril()[None, None]  # (1, 1, T, T) causal
         keys = torch.cat([valid, torch.ones(b, t - n_prefix, dtype=torch.bool, device=x.device)], dim=1)
@@ -219,9 +232,9 @@ class UniLACT(nn.Module):
         if with_actions:
             rows = torch.zeros(t, dtype=torch.bool, device=x.device)
             rows[n_prefix + n_lat :] = True
-            if self.cfg.action_context == "latents":  # queries see the latent segment and themselves only
+            if self.cfg.action_context != "all":  # queries see the latent segment (latents) or nothing (codes)
                 cols = torch.zeros(t, dtype=torch.bool, device=x.device)
-                cols[:n_prefix] = True
+                cols[: n_prefix + (n_lat if self.cfg.action_context == "codes" else 0)] = True
                 mask = mask & ~(rows[:, None] & cols[None, :])
             if n_lat and block_latents is not None:
                 cols = torch.zeros(t, dtype=torch.bool, device=x.device)
@@ -235,7 +248,11 @@ class UniLACT(nn.Module):
             heads = self.targets if target == MULTI else [target]
             out["logits"] = {m: self.heads[m](slots) for m in heads}
         if with_actions:
-            out.update(self.action_out(h[:, -self.chunk :], skip))
+            if self.plan_codes and target is not None and self.cfg.plan_source == "predicted":
+                # the codes the GPT itself predicts at each slot (teacher-forced), as at inference
+                m = self.targets[0] if target == MULTI else target
+                plan = self.plan(out["logits"][m].argmax(-1), code, block_latents)
+            out.update(self.action_out(h[:, -self.chunk :], self.skip(x_prefix, valid, plan)))
         return out
 
     def action_out(self, h: torch.Tensor, skip: torch.Tensor | None = None) -> dict:
@@ -257,13 +274,19 @@ class UniLACT(nn.Module):
 
         -> arm (B, k, n_arm) normalised, gripper (B, k) logits, codes (B, N) when decoded."""
         x, valid = self.prefix(rgb, texts)
-        b, skip = len(x), self.skip(x, valid)
+        b = len(x)
         queries = self.action_queries.expand(b, -1, -1)
-        hide = self.chunk if self.cfg.action_context == "latents" else 0  # query rows that cannot see the prefix
+        hide = self.chunk if self.cfg.action_context != "all" else 0  # query rows that cannot see the prefix
         if not decode or self.latent is None:
+            skip = self.skip(x, valid)
             return self.action_out(self._run(torch.cat([x, queries], 1), valid, None, hide)[:, -self.chunk :], skip)
         m = self.latent.primary
         bos, code = self.start_token(m), self.input_code(m)
+        if self.cfg.action_context == "codes":  # decode the plan, then act from o_t, text and its codes
+            codes = self.generate_codes(x, valid, bos, code, m, use_cache)
+            skip = self.skip(x, valid, self.plan(codes, code))
+            return {**self.action_out(self.gpt(queries, causal=True), skip), "codes": codes}
+        skip = self.skip(x, valid)
         codes = torch.zeros(b, 0, dtype=torch.long, device=x.device)
         if not use_cache:  # full recompute each step (the benchmark's baseline)
             for _ in range(self.latent.queries):
@@ -281,6 +304,23 @@ class UniLACT(nn.Module):
                 step = torch.cat([step, queries], 1)  # last latent + the action queries together
             h = self._run(step, valid, cache, hide if i == self.latent.queries else 0)
         return {**self.action_out(h[:, -self.chunk :], skip), "codes": codes}
+
+    def generate_codes(self, x, valid, bos: str, code: str, m: str, use_cache: bool) -> torch.Tensor:
+        """Greedy decoding of the N latent codes after the prefix x (B, L, W) -> (B, N)."""
+        b = len(x)
+        codes = torch.zeros(b, 0, dtype=torch.long, device=x.device)
+        cache = KVCache() if use_cache else None
+        h = self._run(torch.cat([x, self.latent_tokens(bos, None, code).expand(b, -1, -1)], 1), valid, cache)
+        for i in range(1, self.latent.queries + 1):
+            nxt = self.heads[m](h[:, -1]).argmax(-1, keepdim=True)  # z_i
+            codes = torch.cat([codes, nxt], 1)
+            if i == self.latent.queries:
+                break
+            if use_cache:
+                h = self._run(self.code_embed[code](nxt) + self.latent_pos[:, i : i + 1], valid, cache)
+            else:
+                h = self._run(torch.cat([x, self.latent_tokens(bos, codes, code)], 1), valid, None)
+        return codes
 
     def _run(self, x: torch.Tensor, valid: torch.Tensor, cache: KVCache | None, hide_prefix: int = 0) -> torch.Tensor:
         """Causal pass over new tokens x (B, T, W) after `cache`'s; `valid` masks the text padding;

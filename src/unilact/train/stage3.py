@@ -219,4 +219,4 @@ def mean_action_l1(model: UniLACT, dataset, idx: np.ndarray) -> float:
 
 
 # Policy settings a fine-tuning run may change on top of its --init run (the rest is the architecture).
-FINETUNE_ONLY = {"finetune_targets", "latent_mask_prob", "arm_weight", "gripper_weight", "latent_weight", "dropout"}
+FINETUNE_ONLY = {"plan_source", "finetune_targets", "latent_mask_prob", "arm_weight", "gripper_weight", "latent_weight", "dropout"}
