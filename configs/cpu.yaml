@@ -1,13 +1,14 @@
 # The embedded default: Meta-World MT10 on this 2-core CPU machine.
 collect:
   tasks: [mt10]
-  episodes_per_task: 20
-  camera: workspace
+  episodes_per_task: 50   # 45 demos per seen task (~38 after the hold-out), 50 videos per unseen task
+  demo_fraction: 0.9
+  camera: near            # the spec's pose, 0.2 m closer than `workspace` (docs/policy.md)
   resolution: 128
   workers: 2
 data:
   resolution: 64          # the LAM and policy run at 64 px on this CPU (collected frames are 128 px)
-  frame_offset: 5
+  frame_offset_s: 0.167   # H = 13 steps at 80 Hz (the paper's H = 5 at 30 Hz); chosen by measurement, docs/policy.md
   augment_shift: 3
 lam:
   mode: unilarn
@@ -18,25 +19,32 @@ lam_train:
   lr: 3.0e-4
   eval_every: 250
   ckpt_every: 250
-policy:
-  visual_pool: 4          # 8 x 8 patches of o_t pooled to 4 x 4 visual tokens: 2-3x cheaper steps on CPU
-  width: 256
+policy:                   # docs/policy.md: each choice below and the run that decided it
+  encoder: conv           # conv stem + spatial softmax: 16 keypoint tokens + 1 pooled token
+  conv_channels: [16, 32, 32, 64]
+  keypoints: 16
+  visual_pool: 0
+  text_pool: true         # the instruction as one mean-pooled MiniLM token
+  action_skip: true       # the action MLP reads o_t's tokens and the text directly (a plain BC's route)
+  action_context: latents # the action queries attend to the latent segment only
+  width: 128
   depth: 4
   heads: 4
+  mlp_hidden: 128
   image_size: 64
   patch: 8
 pretrain:
-  steps: 800
+  steps: 1000
   batch_size: 32
-  lr: 3.0e-4
-  eval_every: 250
-  ckpt_every: 250
+  lr: 5.0e-4
+  eval_every: 500
+  ckpt_every: 500
 finetune:
-  steps: 800
+  steps: 3000             # the `none` baseline trains pretrain + finetune = 4,000 steps
   batch_size: 32
-  lr: 3.0e-4
-  eval_every: 250
-  ckpt_every: 250
+  lr: 5.0e-4
+  eval_every: 500
+  ckpt_every: 500
 eval:
   num_envs: 5             # 5 episodes of a task in lockstep, one batched policy call per re-plan
   pipeline_episodes: 10   # `unilact pipeline` evaluates 10 per task to fit its hour; `unilact eval` uses eval.episodes = 50

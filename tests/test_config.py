@@ -9,7 +9,7 @@ def test_defaults_and_preset_extends():
     assert isinstance(cfg, Config)
     assert cfg.collect.tasks == ["reach-v3", "drawer-close-v3"]
     assert cfg.collect.resolution == 64
-    assert cfg.collect.camera == "workspace"  # inherited from cpu via `extends`
+    assert cfg.collect.camera == "near"  # inherited from cpu via `extends`
 
 
 def test_overrides_are_typed():
