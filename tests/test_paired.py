@@ -73,7 +73,7 @@ def test_pipeline_report_gives_paired_differences(tmp_path):
 
     cfg = load_config("smoke")  # seen: reach-v3; unseen: drawer-close-v3
     rng = np.random.default_rng(0)
-    for name, p in (("unilact", 0.9), ("rgb", 0.5), ("none", 0.5)):
+    for name, p in (("unilact", 0.9), ("rgb", 0.5), ("none", 0.5), ("none-ft", 0.3)):
         r = result({t: list(rng.random(20) < p) for t in ("reach-v3", "drawer-close-v3")}, {"reach-v3"})
         (tmp_path / f"eval-{name}").mkdir()
         (tmp_path / f"eval-{name}" / "eval.json").write_text(json.dumps(r))
@@ -81,9 +81,13 @@ def test_pipeline_report_gives_paired_differences(tmp_path):
     text = write_pipeline_report(tmp_path, cfg).read_text()
     assert "Paired differences" in text and "| difference | seen | unseen |" in text
     rows = [ln for ln in text.splitlines() if ln.startswith("| ") and " − " in ln]
+    total, ft = cfg.pretrain.steps + cfg.finetune.steps, cfg.finetune.steps  # both no-latent budgets have a row
     assert [r.split(" | ")[0] for r in rows] == [
-        "| UniLACT (unilarn latents) − RGB-only latents (Moto-style)", "| UniLACT (unilarn latents) − no latent pretraining",
-        "| RGB-only latents (Moto-style) − no latent pretraining"]  # fmt: skip
+        "| UniLACT (unilarn latents) − RGB-only latents (Moto-style)",
+        f"| UniLACT (unilarn latents) − no latent pretraining ({total} steps)",
+        f"| RGB-only latents (Moto-style) − no latent pretraining ({total} steps)",
+        f"| UniLACT (unilarn latents) − no latent pretraining ({ft} steps)",
+        f"| RGB-only latents (Moto-style) − no latent pretraining ({ft} steps)"]  # fmt: skip
     a, b = (json.loads((tmp_path / f"eval-{n}" / "eval.json").read_text()) for n in ("unilact", "none"))
     assert format_difference(paired_difference(a, b, seen=True)) in rows[1]
 
@@ -103,7 +107,7 @@ def test_every_policy_of_a_comparison_is_evaluated_on_the_same_layouts(tmp_path,
         for name, fn in p.stages:
             if name.startswith("eval-"):
                 fn()
-    assert len(calls) == 3 + 6 * 2 and len({(repr(ev), n) for _, ev, n in calls}) == 1 and calls[0][2] == 3
+    assert len(calls) == 4 + 6 * 2 and len({(repr(ev), n) for _, ev, n in calls}) == 1 and calls[0][2] == 3
 
 
 def test_two_policies_run_the_same_layout_seeds(tmp_path):
