@@ -1,8 +1,8 @@
 collect:
   tasks:
   - mt10
-  episodes_per_task: 20
-  camera: workspace
+  episodes_per_task: 50
+  camera: near
   resolution: 128
   max_steps: 250
   post_success_steps: 5
@@ -17,7 +17,7 @@ collect:
   - drawer-open-v3
   - button-press-topdown-v3
   - window-open-v3
-  demo_fraction: 0.5
+  demo_fraction: 0.9
   demo_fraction_by_task: {}
   rgb_format: video
   video_crf: 0
@@ -32,9 +32,12 @@ data:
   depth_far: 3.0
   depth_invalid_fill: 1.0
   frame_offset: 5
-  frame_offset_s: null
+  frame_offset_s: 0.167
   action_chunk: 5
   augment_shift: 3
+  holdout: 0.15
+  split_seed: 0
+  feature_cache: true
 lam:
   mode: unilarn
   queries: 8
@@ -63,6 +66,7 @@ lam:
   vq_lookup_dim: 0
   vq_diversity: null
   commitment: 0.25
+  vq_estimator: ste
 lam_train:
   steps: 1000
   batch_size: 32
@@ -75,7 +79,6 @@ lam_train:
   eval_every: 250
   ckpt_every: 250
   log_every: 25
-  holdout: 0.15
   seed: 0
   precision: fp32
   compile: false
@@ -83,15 +86,22 @@ policy:
   text_encoder: minilm
   text_dir: null
   text_tokens: 16
-  encoder: vit
+  text_pool: true
+  encoder: conv
   mae_dir: null
   image_size: 64
   patch: 8
   enc_width: 128
   enc_depth: 2
   enc_heads: 4
-  visual_pool: 4
-  width: 256
+  visual_pool: 0
+  conv_channels:
+  - 16
+  - 32
+  - 32
+  - 64
+  keypoints: 16
+  width: 128
   depth: 4
   heads: 4
   dropout: 0.1
@@ -103,47 +113,49 @@ policy:
   finetune_targets:
   - u
   latent_mask_prob: 0.5
-  mlp_hidden: 256
+  action_skip: true
+  action_context: latents
+  plan_source: labels
+  mlp_hidden: 128
   gripper_dim: -1
   arm_weight: 1.0
   gripper_weight: 0.1
   latent_weight: 1.0
 pretrain:
-  steps: 800
+  steps: 1000
   batch_size: 32
   grad_accum: 1
-  lr: 0.0003
+  lr: 0.0005
   weight_decay: 0.0001
   warmup_steps: 100
   min_lr_ratio: 0.1
   grad_clip: 1.0
-  eval_every: 250
-  ckpt_every: 250
+  eval_every: 500
+  ckpt_every: 500
   log_every: 25
-  holdout: 0.15
   seed: 0
   precision: fp32
   compile: false
 finetune:
-  steps: 800
+  steps: 3000
   batch_size: 32
   grad_accum: 1
-  lr: 0.0003
+  lr: 0.0005
   weight_decay: 0.0001
   warmup_steps: 100
   min_lr_ratio: 0.1
   grad_clip: 1.0
-  eval_every: 250
-  ckpt_every: 250
+  eval_every: 500
+  ckpt_every: 500
   log_every: 25
-  holdout: 0.15
   seed: 0
   precision: fp32
   compile: false
 eval:
   tasks:
   - mt10
-  episodes: 10
+  episodes: 50
+  pipeline_episodes: 10
   max_steps: 250
   execute: null
   num_envs: 5
