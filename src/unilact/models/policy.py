@@ -282,41 +282,31 @@ class UniLACT(nn.Module):
             return self.action_out(self._run(torch.cat([x, queries], 1), valid, None, hide)[:, -self.chunk :], skip)
         m = self.latent.primary
         bos, code = self.start_token(m), self.input_code(m)
-        if self.cfg.action_context == "codes":  # decode the plan, then act from o_t, text and its codes
-            codes = self.generate_codes(x, valid, bos, code, m, use_cache)
+        cache = KVCache() if use_cache else None  # None: full recompute each step (the benchmark's baseline)
+        codes = self.generate_codes(x, valid, bos, code, m, cache)
+        if self.cfg.action_context == "codes":  # act from o_t, the text and the plan's codes
             skip = self.skip(x, valid, self.plan(codes, code))
             return {**self.action_out(self.gpt(queries, causal=True), skip), "codes": codes}
-        skip = self.skip(x, valid)
-        codes = torch.zeros(b, 0, dtype=torch.long, device=x.device)
-        if not use_cache:  # full recompute each step (the benchmark's baseline)
-            for _ in range(self.latent.queries):
-                h = self._run(torch.cat([x, self.latent_tokens(bos, codes, code)], 1), valid, None)
-                codes = torch.cat([codes, self.heads[m](h[:, -1]).argmax(-1, keepdim=True)], 1)
-            seq = torch.cat([x, self.latent_tokens(bos, codes, code), queries], 1)
-            return {**self.action_out(self._run(seq, valid, None, hide)[:, -self.chunk :], skip), "codes": codes}
-        cache = KVCache()
-        h = self._run(torch.cat([x, self.latent_tokens(bos, None, code).expand(b, -1, -1)], 1), valid, cache)
-        for i in range(1, self.latent.queries + 1):
-            nxt = self.heads[m](h[:, -1]).argmax(-1, keepdim=True)  # z_i
-            codes = torch.cat([codes, nxt], 1)
-            step = self.code_embed[code](nxt) + self.latent_pos[:, i : i + 1]
-            if i == self.latent.queries:
-                step = torch.cat([step, queries], 1)  # last latent + the action queries together
-            h = self._run(step, valid, cache, hide if i == self.latent.queries else 0)
-        return {**self.action_out(h[:, -self.chunk :], skip), "codes": codes}
+        if cache is not None:  # the last latent + the action queries in one step
+            n = self.latent.queries
+            step = torch.cat([self.code_embed[code](codes[:, -1:]) + self.latent_pos[:, n : n + 1], queries], 1)
+        else:
+            step = torch.cat([x, self.latent_tokens(bos, codes, code), queries], 1)
+        h = self._run(step, valid, cache, hide)
+        return {**self.action_out(h[:, -self.chunk :], self.skip(x, valid)), "codes": codes}
 
-    def generate_codes(self, x, valid, bos: str, code: str, m: str, use_cache: bool) -> torch.Tensor:
-        """Greedy decoding of the N latent codes after the prefix x (B, L, W) -> (B, N)."""
+    def generate_codes(self, x, valid, bos: str, code: str, m: str, cache: KVCache | None) -> torch.Tensor:
+        """Greedy decoding of the N latent codes after the prefix x (B, L, W) -> (B, N). With a
+        cache, it is left holding the prefix, BOS and z_1 .. z_{N-1} (z_N is not fed)."""
         b = len(x)
         codes = torch.zeros(b, 0, dtype=torch.long, device=x.device)
-        cache = KVCache() if use_cache else None
         h = self._run(torch.cat([x, self.latent_tokens(bos, None, code).expand(b, -1, -1)], 1), valid, cache)
         for i in range(1, self.latent.queries + 1):
             nxt = self.heads[m](h[:, -1]).argmax(-1, keepdim=True)  # z_i
             codes = torch.cat([codes, nxt], 1)
             if i == self.latent.queries:
                 break
-            if use_cache:
+            if cache is not None:
                 h = self._run(self.code_embed[code](nxt) + self.latent_pos[:, i : i + 1], valid, cache)
             else:
                 h = self._run(torch.cat([x, self.latent_tokens(bos, codes, code)], 1), valid, None)
