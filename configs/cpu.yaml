@@ -48,3 +48,10 @@ finetune:
 eval:
   num_envs: 5             # 5 episodes of a task in lockstep, one batched policy call per re-plan
   pipeline_episodes: 10   # `unilact pipeline` evaluates 10 per task to fit its hour; `unilact eval` uses eval.episodes = 50
+study:                    # `unilact study` (docs/study.md): its own dataset, 3 seeds x 2 budgets x 4 variants
+  pool_episodes_per_task: 100   # video is cheap: 100 episodes of every MT10 task
+  demo_fraction: 0.5            # 50 demos per seen task, 42 after the 15% hold-out; unseen tasks video only
+  budgets: [10, all]            # demos per seen task in fine-tuning (finetune.demos_per_task)
+  variants: [unilact, rgb, none, none-ft]
+  seeds: 3
+  episodes_per_task: 50

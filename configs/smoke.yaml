@@ -56,3 +56,10 @@ eval:
   pipeline_episodes: 2    # the cpu preset's 10 would make the smoke run slower
   max_steps: 100
   videos_per_task: 1
+study:
+  pool_episodes_per_task: 4
+  demo_fraction: 0.75     # 3 demos of reach: 1 held out, 2 to fine-tune on, so the budgets 1 and all differ
+  budgets: [1, all]
+  seeds: 2
+  episodes_per_task: 2
+  n_boot: 1000

@@ -4,6 +4,11 @@ embedding + MLP to a 5-action chunk, L1 — trained on exactly the demos and fra
 finetune` run used, and evaluated with the same closed loop.
 
     python scripts/plain_bc.py --like runs/finetune-none --out runs/plain-bc [--steps 3000]
+    python scripts/plain_bc.py --dataset data/mt10 --tasks push-v3 --resolution 128 --out runs/bc-push
+
+With `--like` it reuses that run's cache and training demos; with `--dataset` it builds its own
+cache at `--resolution` (beside the dataset's default one) and takes the dataset's one split
+(`data.holdout` 0.15, `data.split_seed` 0), optionally of a few `--tasks` only.
 
 It reuses the project's cache, windows (random shift), conv front end and evaluator; only the GPT
 is replaced by an MLP, so a gap between the two isolates the policy core.
@@ -22,11 +27,13 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from unilact.data.cache import FrameCache, default_cache_dir, resize_rgb
+from unilact.config import DataConfig
+from unilact.data.cache import FrameCache, build_cache, default_cache_dir, resize_rgb
 from unilact.data.lerobot import write_json_atomic
-from unilact.data.windows import PolicyWindows
+from unilact.data.windows import PolicyWindows, split_episodes
 from unilact.eval.rollout import evaluate
 from unilact.models.encoders import SpatialSoftmax
+from unilact.sim.metaworld import resolve_tasks
 from unilact.train.loop import collate
 from unilact.train.stage2 import read_policy_meta
 from unilact.train.stage3 import arm_stats
@@ -88,7 +95,11 @@ class BCPolicy:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--like", required=True, help="a `unilact finetune` run: same dataset, cache and demos")
+    src = ap.add_mutually_exclusive_group(required=True)
+    src.add_argument("--like", help="a `unilact finetune` run: same dataset, cache and demos")
+    src.add_argument("--dataset", help="a `unilact collect` dataset: own cache at --resolution, the one split")
+    ap.add_argument("--resolution", type=int, default=64, help="with --dataset: frame size of the cache")
+    ap.add_argument("--tasks", default=None, help="comma-separated seen tasks to train and evaluate (default: all)")
     ap.add_argument("--out", required=True)
     ap.add_argument("--steps", type=int, default=3000)
     ap.add_argument("--batch-size", type=int, default=64)
@@ -104,14 +115,26 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "1")))
     torch.manual_seed(args.seed)
-    meta = read_policy_meta(args.like)
-    cache = FrameCache(default_cache_dir(meta["dataset"]))
-    data = PolicyWindows(cache, 5, ("demo",), meta["train_episodes"], shift=args.shift, seed=args.seed)
-    tasks = sorted({cache.episodes[i]["task_name"] for i in meta["train_episodes"]})
-    task_of = {cache.episodes[i]["instruction"]: cache.episodes[i]["task_name"] for i in meta["train_episodes"]}
+    if args.like:
+        meta = read_policy_meta(args.like)
+        dataset = meta["dataset"]
+        cache = FrameCache(default_cache_dir(dataset))
+        train_eps = meta["train_episodes"]
+    else:
+        dataset = args.dataset
+        cache_dir = default_cache_dir(dataset).with_name(f"{default_cache_dir(dataset).name}-bc{args.resolution}")
+        cache = build_cache(dataset, cache_dir, DataConfig(resolution=args.resolution))
+        train_eps, _ = split_episodes(cache, 0.15, seed=0, roles=("demo",))
+    if args.tasks:
+        keep = set(resolve_tasks(args.tasks))
+        train_eps = [i for i in train_eps if cache.episodes[i]["task_name"] in keep]
+    data = PolicyWindows(cache, 5, ("demo",), train_eps, shift=args.shift, seed=args.seed)
+    tasks = sorted({cache.episodes[i]["task_name"] for i in train_eps})
+    task_of = {cache.episodes[i]["instruction"]: cache.episodes[i]["task_name"] for i in train_eps}
+    print(f"{len(train_eps)} demos of {len(tasks)} task(s), {len(data)} windows at {cache.resolution} px", flush=True)
     channels = tuple(int(c) for c in args.channels.split(","))
     model = PlainBC(tasks, 5, cache.actions.shape[1], keypoints=args.keypoints, channels=channels)
-    arm_mean, arm_std = (torch.from_numpy(a) for a in arm_stats(cache, meta["train_episodes"], gripper_dim=-1))
+    arm_mean, arm_std = (torch.from_numpy(a) for a in arm_stats(cache, train_eps, gripper_dim=-1))
     model.arm_mean, model.arm_std, model.loss = arm_mean, arm_std, args.loss
     opt = torch.optim.AdamW(model.parameters(), lr=args.lr, weight_decay=1e-4)
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, args.lr, total_steps=args.steps, pct_start=0.05)
@@ -132,7 +155,7 @@ def main() -> None:
         if step % 250 == 0 or step == args.steps - 1:
             print(f"step {step} loss {loss.item():.4f} ({time.time() - start:.0f} s)", flush=True)
     torch.save(model.state_dict(), out / "model.pt")
-    collect = json.loads((Path(meta["dataset"]) / "meta" / "unilact.json").read_text())["collect"]
+    collect = json.loads((Path(dataset) / "meta" / "unilact.json").read_text())["collect"]
     result = evaluate(BCPolicy(model, task_of, cache.resolution), tasks, out / "eval", episodes=args.episodes,
                       seen_tasks=tasks, max_steps=250, num_envs=5, camera=collect["camera"],
                       resolution=collect["resolution"], progress=False)  # fmt: skip

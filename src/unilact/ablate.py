@@ -63,9 +63,8 @@ def build_ablation(out: str | Path, cfg: Config, seeds: int = 1, tables=TABLES, 
     """The ablation as pipeline stages. `lams` {mode: run dir}: stage-1 LAMs trained already (e.g.
     by `unilact pipeline` on the same dataset), used instead of training that mode again."""
     from unilact.errors import ConfigError
-    from unilact.pipeline import evaluate_stage, no_latent_cfg
+    from unilact.pipeline import add_lam_stages, evaluate_stage, no_latent_cfg
     from unilact.sim.collect import collect
-    from unilact.train.stage1 import ensure_labels, train_lam
     from unilact.train.stage2 import pretrain
     from unilact.train.stage3 import finetune
 
@@ -87,13 +86,7 @@ def build_ablation(out: str | Path, cfg: Config, seeds: int = 1, tables=TABLES, 
     if dataset is None:
         p.add("collect", lambda: collect(cfg.collect, data, resume=True, progress=progress))
     runs = variants(tables)
-    lam_dir = {}
-    for mode in dict.fromkeys(v.lam_mode for v in runs if v.lam_mode):
-        lam_dir[mode] = lams.get(mode, out / f"lam-{mode}")
-        if mode not in lams:
-            lam_cfg = dataclasses.replace(cfg, lam=dataclasses.replace(cfg.lam, mode=mode))
-            p.add(f"train-lam-{mode}", lambda c=lam_cfg, r=lam_dir[mode]: train_lam(data, r, c, progress=progress))
-        p.add(f"label-{mode}", lambda r=lam_dir[mode]: ensure_labels(r, data, progress=progress))
+    lam_dir = add_lam_stages(p, data, cfg, [v.lam_mode for v in runs if v.lam_mode], given=lams)
     done: dict[tuple, Path] = {}  # identical (LAM, policy settings, seed) runs are trained once
     pretrained: dict[tuple, Path] = {}  # and so are identical stage-2 runs (fine-tuning-only keys differ)
     for v in runs:
@@ -126,9 +119,9 @@ def _policy_key(cfg: Config, ignore: set[str]) -> str:
 
 
 def _variant_cfg(cfg: Config, v: Variant, seed: int) -> Config:
-    policy = dataclasses.replace(cfg.policy, **v.policy)
-    return dataclasses.replace(cfg, policy=policy, pretrain=dataclasses.replace(cfg.pretrain, seed=seed),
-                               finetune=dataclasses.replace(cfg.finetune, seed=seed))  # fmt: skip
+    from unilact.pipeline import with_policy_seed
+
+    return with_policy_seed(cfg, seed, **v.policy)
 
 
 def _alias(p: Pipeline, run: Path, same: Path, v: Variant, seed: int) -> None:

@@ -169,6 +169,31 @@ def cmd_ablate(args) -> int:
     return 0
 
 
+def cmd_study(args) -> int:
+    from pathlib import Path
+
+    from unilact.study import build_study, write_study_report
+
+    cfg = _load(args, {})
+    p = build_study(args.out, cfg, results=args.results, progress=not args.quiet)
+    if args.list:
+        cells = len(p.cfg.study.variants) * len(p.cfg.study.budgets) * p.cfg.study.seeds
+        todo = sum(name.startswith("eval-") for name, _ in p.stages)
+        print(f"{args.out}: {cells} cells, {cells - todo} finished in {args.results or args.out}; "
+              f"{len(p.stages)} stages scheduled:")  # fmt: skip
+        for i, (name, _) in enumerate(p.stages, 1):
+            print(f"  [{i}/{len(p.stages)}] {name}{': done earlier' if p.done(name) else ''}")
+        return 0
+    if args.report_only:
+        p.check_config()
+        path = write_study_report(Path(args.out), p.cfg, Path(args.results) if args.results else None)
+        print(f"{path}: written from the finished cells")
+        return 0
+    p.run()
+    print(f"{args.out}: study done; report {args.out}/report.md" + (f" and {args.results}/report.md" if args.results else ""))
+    return 0
+
+
 def cmd_eval_calvin(args) -> int:
     from unilact.eval.calvin import evaluate_calvin
     from unilact.policy import Policy
@@ -430,6 +455,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     _add_config_args(p)
     p.set_defaults(func=cmd_ablate)
+
+    p = sub.add_parser("study", help="the multi-seed paired study: UniLACT vs RGB-only vs no latents per demo budget "
+                       "(resumable, docs/study.md)")  # fmt: skip
+    p.add_argument("--out", required=True, help="study directory (an interrupted study resumes)")
+    p.add_argument("--results", help="folder that receives each finished cell (eval.json, small config and meta) and "
+                   "the report, e.g. docs/results/study-cpu; cells found there with the same settings are not run "
+                   "again (default: --out)")  # fmt: skip
+    p.add_argument("--report-only", action="store_true", help="write report.md / study.json / plots from the cells "
+                   "finished so far (missing cells marked) and run nothing")  # fmt: skip
+    p.add_argument("--list", action="store_true", help="print the stages that would run, and run nothing")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    _add_config_args(p)
+    p.set_defaults(func=cmd_study)
 
     p = sub.add_parser("info", help="model sizes (trainable / frozen parameters) of a preset, or of a trained policy")
     p.add_argument("--policy", help="a `pretrain` / `finetune` run directory: its sizes and the data it used")

@@ -293,6 +293,11 @@ class TrainConfig:
     decay to lr * min_lr_ratio; grad_clip: max global grad norm (applied after backward);
     eval_every / ckpt_every / log_every: in steps; seed; precision: `fp32` or `bf16` (autocast,
     GPU); compile: torch.compile. (The held-out episodes are the dataset's, `data.holdout`.)
+    demos_per_task (stage 3 only, `finetune.demos_per_task`): keep at most this many training demo
+    episodes per seen task (None: all); the kept ones are the first of one fixed order per task
+    drawn from data.split_seed, so a smaller budget's demos are a subset of a larger one's and every
+    variant and seed gets the same ones; held-out episodes never change (`data.windows.cap_demos`).
+    Stages 1-2 refuse it: they train on every non-held-out episode without actions.
     """
 
     steps: int = 2000
@@ -309,14 +314,24 @@ class TrainConfig:
     seed: int = 0
     precision: str = "fp32"
     compile: bool = False
+    demos_per_task: int | None = None
 
     def __post_init__(self):
+        if self.demos_per_task is not None and self.demos_per_task < 1:
+            raise ConfigError(f"demos_per_task={self.demos_per_task} must be >= 1 (or null: every training demo)")
         if self.steps < 1 or self.batch_size < 1 or self.grad_accum < 1:
             raise ConfigError(
                 f"train.steps={self.steps}, batch_size={self.batch_size}, grad_accum={self.grad_accum} must be >= 1"
             )
         if self.precision not in ("fp32", "bf16"):
             raise ConfigError(f"train.precision={self.precision!r} must be 'fp32' or 'bf16'")
+
+    def refuse_demo_budget(self, section: str) -> None:
+        """Stages 1-2 train on every non-held-out episode without actions: a demo budget is stage 3's."""
+        if self.demos_per_task is not None:
+            raise ConfigError(f"{section}.demos_per_task={self.demos_per_task}: stage {'1' if section == 'lam_train' else '2'} "
+                              "trains on every non-held-out episode (video and demo, no actions); the demo budget "
+                              "is a fine-tuning key, finetune.demos_per_task")  # fmt: skip
 
 
 TARGETS = ("u", "r", "d")  # latent target modalities of stages 2-3: unified, RGB, depth
@@ -489,6 +504,57 @@ class EvalConfig:
             raise ConfigError(f"eval.baselines={self.baselines}: {bad} not among rgb, none, none-ft")
 
 
+# `unilact study` variants -> the stage-1 mode of their latents (None: no latent pretraining)
+STUDY_VARIANTS = {"unilact": "unilarn", "rgb": "rgb", "depth": "depth", "unified": "unified",
+                  "rgb+depth": "rgb+depth", "none": None, "none-ft": None}  # fmt: skip
+
+
+@dataclass
+class StudyConfig:
+    """The multi-seed study (`unilact study`, docs/study.md): which policies, how many, how evaluated.
+
+    Dataset (the study collects its own; every other collect key is the preset's):
+        pool_episodes_per_task: episodes of every task (collect.episodes_per_task of the study).
+        demo_fraction: fraction of a seen task's episodes that are `demo` (collect.demo_fraction);
+            unseen tasks are video only.
+    Runs:
+        variants: among `unilact` (UniLARN latents), `rgb` (Moto-style RGB-only LAM), `none` (no
+            latent pretraining, fine-tuned for pretrain.steps + finetune.steps: the same total
+            optimiser steps), `none-ft` (the same for finetune.steps: the same action steps), and
+            the optional LAM modes `depth`, `unified`, `rgb+depth`. One LAM per mode, seed
+            lam_train.seed for every policy seed.
+        budgets: demo budgets per seen task (finetune.demos_per_task of each run): ints, or `all`
+            (every training demo after the hold-out).
+        seeds: policy seeds 0 .. seeds-1 (pretrain.seed and finetune.seed of each run).
+        episodes_per_task: closed-loop evaluation episodes per task of every policy, on the same
+            layout seeds (eval.pipeline_episodes of the study).
+    Statistics:
+        n_boot: bootstrap replicates of the paired intervals; boot_seed: their RNG seed.
+    """
+
+    pool_episodes_per_task: int = 100
+    demo_fraction: float = 0.5
+    variants: list[str] = field(default_factory=lambda: ["unilact", "rgb", "none", "none-ft"])
+    budgets: list[int | str] = field(default_factory=lambda: [10, "all"])
+    seeds: int = 3
+    episodes_per_task: int = 50
+    n_boot: int = 10_000
+    boot_seed: int = 0
+
+    def __post_init__(self):
+        bad = [v for v in self.variants if v not in STUDY_VARIANTS]
+        if bad or not self.variants or len(set(self.variants)) < len(self.variants):
+            raise ConfigError(f"study.variants={self.variants}: need distinct names among {', '.join(STUDY_VARIANTS)}")
+        bad = [b for b in self.budgets if b != "all" and (isinstance(b, str) or b < 1)]
+        if bad or not self.budgets or len(set(self.budgets)) < len(self.budgets):
+            raise ConfigError(f"study.budgets={self.budgets}: need distinct demo budgets, each an int >= 1 or 'all'")
+        if min(self.seeds, self.episodes_per_task, self.pool_episodes_per_task, self.n_boot) < 1:
+            raise ConfigError(f"study.seeds={self.seeds}, episodes_per_task={self.episodes_per_task}, "
+                              f"pool_episodes_per_task={self.pool_episodes_per_task}, n_boot={self.n_boot} must be >= 1")  # fmt: skip
+        if not 0.0 <= self.demo_fraction <= 1.0:
+            raise ConfigError(f"study.demo_fraction={self.demo_fraction} must be within [0, 1]")
+
+
 @dataclass
 class Config:
     """Everything one run needs; each section configures one stage."""
@@ -501,6 +567,7 @@ class Config:
     pretrain: TrainConfig = field(default_factory=TrainConfig)
     finetune: TrainConfig = field(default_factory=TrainConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
+    study: StudyConfig = field(default_factory=StudyConfig)
 
 
 def require_same(section: str, asked, used, keys, why: str) -> None:
@@ -639,6 +706,19 @@ def _coerce(tp, value, source: str, key: str):
             return value
         raise bad
     raise ConfigError(f"{source}: {key}: unsupported config type {tp}")
+
+
+def with_defaults(cls: type, data: dict | None) -> dict:
+    """`data` (a section as an older run's config.yaml stored it) with every field it lacks set
+    to `cls`'s default, recursively: a key added since then, at its default, is the same setting."""
+    out, hints = dict(data or {}), typing.get_type_hints(cls)
+    defaults = dataclasses.asdict(cls())
+    for name in defaults:
+        if name not in out:
+            out[name] = defaults[name]
+        elif dataclasses.is_dataclass(hints[name]) and isinstance(out[name], dict):
+            out[name] = with_defaults(hints[name], out[name])
+    return out
 
 
 def to_dict(cfg) -> dict:

@@ -18,7 +18,9 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
-from unilact.config import Config, dump_yaml
+import yaml
+
+from unilact.config import Config, dump_yaml, to_dict, with_defaults
 from unilact.data.lerobot import write_json_atomic
 from unilact.errors import ConfigError, DatasetError
 
@@ -28,7 +30,6 @@ log = logging.getLogger(__name__)
 class Pipeline:
     def __init__(self, out: str | Path, cfg: Config, progress: bool = True):
         self.out, self.cfg, self.progress = Path(out), cfg, progress
-        self.out.mkdir(parents=True, exist_ok=True)
         self.status_path = self.out / "pipeline.json"
         self.status = json.loads(self.status_path.read_text()) if self.status_path.is_file() else {"stages": {}}
         self.stages: list[tuple[str, Callable[[], object]]] = []
@@ -36,12 +37,20 @@ class Pipeline:
     def add(self, name: str, fn: Callable[[], object]) -> None:
         self.stages.append((name, fn))
 
-    def run(self) -> dict:
+    def check_config(self) -> None:
+        """A directory holding a run with other settings is an error (a key added to the config
+        since that run was made counts at its default)."""
         config = self.out / "config.yaml"
-        resolved = dump_yaml(self.cfg)
-        if config.is_file() and config.read_text() != resolved:
+        if config.is_file() and with_defaults(Config, yaml.safe_load(config.read_text())) != to_dict(self.cfg):
             raise ConfigError(f"{self.out}: holds a pipeline run with other settings; choose another --out")
-        config.write_text(resolved)
+
+    def done(self, name: str) -> bool:
+        return (self.out / ".done" / f"{name}.json").is_file()
+
+    def run(self) -> dict:
+        self.check_config()
+        self.out.mkdir(parents=True, exist_ok=True)
+        write_text_atomic(self.out / "config.yaml", dump_yaml(self.cfg))
         for i, (name, fn) in enumerate(self.stages, 1):
             marker = self.out / ".done" / f"{name}.json"
             head = f"[{i}/{len(self.stages)}] {name}"
@@ -115,6 +124,34 @@ def evaluate_stage(policy_dir: Path, out: Path, cfg: Config, progress: bool = Tr
                     camera=camera, resolution=resolution, instructions=ev.instructions, progress=progress)  # fmt: skip
 
 
+def with_lam_mode(cfg: Config, mode: str) -> Config:
+    """`cfg` with stage 1 in `mode` (the config of that mode's LAM)."""
+    return dataclasses.replace(cfg, lam=dataclasses.replace(cfg.lam, mode=mode))
+
+
+def with_policy_seed(cfg: Config, seed: int, **policy) -> Config:
+    """`cfg` for policy seed `seed` (the stage-2 and stage-3 seeds), PolicyConfig fields `policy` changed."""
+    return dataclasses.replace(cfg, policy=dataclasses.replace(cfg.policy, **policy),
+                               pretrain=dataclasses.replace(cfg.pretrain, seed=seed),
+                               finetune=dataclasses.replace(cfg.finetune, seed=seed))  # fmt: skip
+
+
+def add_lam_stages(p: Pipeline, data: Path, cfg: Config, modes, given: dict[str, Path] | None = None) -> dict[str, Path]:
+    """Stages `train-lam-MODE` (into p.out/lam-MODE, unless `given` holds a trained LAM of that
+    mode) and `label-MODE` for every mode -> {mode: LAM run}: one LAM per mode, shared by every
+    policy that uses it."""
+    from unilact.train.stage1 import ensure_labels, train_lam
+
+    given, runs = given or {}, {}
+    for mode in dict.fromkeys(modes):
+        runs[mode] = given.get(mode, p.out / f"lam-{mode}")
+        if mode not in given:
+            lam_cfg = with_lam_mode(cfg, mode)
+            p.add(f"train-lam-{mode}", lambda c=lam_cfg, r=runs[mode]: train_lam(data, r, c, progress=p.progress))
+        p.add(f"label-{mode}", lambda r=runs[mode]: ensure_labels(r, data, progress=p.progress))
+    return runs
+
+
 def no_latent_cfg(cfg: Config) -> Config:
     """The `none` baseline's config: fine-tuned for pretrain.steps + finetune.steps, the optimiser
     steps a pretrained variant gets in all, so the comparison is at an equal budget (docs/stage23.md)."""
@@ -138,7 +175,7 @@ def build_pipeline(out: str | Path, cfg: Config, progress: bool = True) -> Pipel
     p.add("collect", lambda: collect(cfg.collect, data, resume=True, progress=progress))
     variants = [("unilact", cfg.lam.mode)] + [(b, "rgb") for b in ev.baselines if b == "rgb"]
     for name, mode in variants:
-        lam_cfg = dataclasses.replace(cfg, lam=dataclasses.replace(cfg.lam, mode=mode))
+        lam_cfg = with_lam_mode(cfg, mode)
         lam, pre, ft = out / f"lam-{name}", out / f"pretrain-{name}", out / f"finetune-{name}"
         p.add(f"train-lam-{name}", lambda c=lam_cfg, r=lam: train_lam(data, r, c, progress=progress))
         p.add(f"label-{name}", lambda r=lam: ensure_labels(r, data, progress=progress))

@@ -52,6 +52,35 @@ def split_episodes(cache: FrameCache, holdout: float, seed: int = 0, roles=ROLES
     return sorted(train), sorted(held)
 
 
+def cap_demos(cache: FrameCache, episodes: list[int], per_task: int | None, seed: int = 0) -> list[int]:
+    """`episodes` (a training split) with at most `per_task` demo episodes of each task kept
+    (None: all). Each task's training demos are put in one order drawn from (seed, task) alone and
+    the first `per_task` kept, so a smaller budget's demos are a subset of a larger one's and every
+    variant and policy seed of a study gets the same ones. Episodes of other roles pass unchanged;
+    only `episodes` are drawn from, so the held-out split never changes."""
+    if per_task is None:
+        return sorted(episodes)
+    by_task: dict[str, list[int]] = {}
+    keep = [i for i in episodes if cache.episodes[i]["role"] != "demo"]
+    for i in sorted(episodes):
+        if cache.episodes[i]["role"] == "demo":
+            by_task.setdefault(cache.episodes[i]["task_name"], []).append(int(i))
+    for task, ids in by_task.items():
+        rng = np.random.default_rng([seed, zlib.crc32(task.encode()), zlib.crc32(b"demo budget")])
+        keep += [int(i) for i in rng.permutation(ids)[:per_task]]
+    return sorted(keep)
+
+
+def demos_per_task(cache: FrameCache, episodes: list[int]) -> dict[str, int]:
+    """{task: demo episodes among `episodes`}, tasks in dataset order."""
+    counts: dict[str, int] = {}
+    for i in episodes:
+        e = cache.episodes[i]
+        if e["role"] == "demo":
+            counts[e["task_name"]] = counts.get(e["task_name"], 0) + 1
+    return {t: counts[t] for t in dict.fromkeys(e["task_name"] for e in cache.episodes) if t in counts}
+
+
 def random_shift(images: list[np.ndarray], pad: int, rng: np.random.Generator) -> list[np.ndarray]:
     """Shift every (T, H, W[, C]) array in `images` by one random (dy, dx) in [-pad, pad],
     replicating the border (DrQ-style); the same shift for all, so RGB and depth stay aligned."""

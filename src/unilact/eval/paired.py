@@ -59,10 +59,10 @@ def episode_outcomes(result: dict, seen: bool | None = None) -> tuple[list[str],
     return tasks, [np.array([e["success"] for e in eps], bool) for eps in per], [[e["seed"] for e in eps] for eps in per]
 
 
-def paired_difference(a: dict, b: dict, seen: bool | None = None, **kwargs) -> dict | None:
-    """`paired_bootstrap` of two eval.json results (a - b) over their seen / unseen / all tasks;
-    None when there is no such task. Results that did not run the same tasks on the same layout
-    seeds cannot be paired: a `UnilactError` says where they differ."""
+def aligned_outcomes(a: dict, b: dict, seen: bool | None = None) -> tuple[list[str], list[np.ndarray], list[np.ndarray]]:
+    """(tasks, a's per-task success arrays, b's in the same task order) of two eval.json results,
+    over their seen / unseen / all tasks. Results that did not run the same tasks on the same
+    layout seeds cannot be paired: a `UnilactError` says where they differ."""
     tasks_a, out_a, seeds_a = episode_outcomes(a, seen)
     tasks_b, out_b, seeds_b = episode_outcomes(b, seen)
     if sorted(tasks_a) != sorted(tasks_b):
@@ -73,7 +73,14 @@ def paired_difference(a: dict, b: dict, seen: bool | None = None, **kwargs) -> d
         if sa != sb:
             raise UnilactError(f"not paired: {task} ran on other layouts ({len(sa)} episodes, seeds {sa[:3]}... "
                                f"vs {len(sb)} episodes, seeds {sb[:3]}...)")  # fmt: skip
-    if not tasks_a:
+    return tasks_a, out_a, out_b
+
+
+def paired_difference(a: dict, b: dict, seen: bool | None = None, **kwargs) -> dict | None:
+    """`paired_bootstrap` of two eval.json results (a - b) over their seen / unseen / all tasks;
+    None when there is no such task; results not run on the same layouts raise (`aligned_outcomes`)."""
+    tasks, out_a, out_b = aligned_outcomes(a, b, seen)
+    if not tasks:
         return None
     return paired_bootstrap(out_a, out_b, **kwargs)
 

@@ -31,6 +31,10 @@ def write_policy_report(run: Path, title: str, meta: dict, baselines: dict[str, 
     lines = [f"# {title}", "", f"Run `{run}`, step {meta.get('step', '?')}; dataset `{meta.get('dataset')}`; "
              f"{len(meta.get('train_episodes', []))} training / {len(meta.get('val_episodes', []))} held-out episodes.",
              ""]  # fmt: skip
+    if meta.get("demos_per_task"):
+        cap = meta.get("demos_per_task_cap")
+        lines += [f"Demos per task ({'all training demos' if cap is None else f'at most {cap}, finetune.demos_per_task'}): "
+                  + ", ".join(f"{t} {n}" for t, n in meta["demos_per_task"].items()) + ".", ""]  # fmt: skip
     if not meta.get("val_episodes"):
         lines += ["No episodes could be held out (one per task): the 'held-out' numbers below are on the training "
                   "episodes.", ""]  # fmt: skip

@@ -171,9 +171,11 @@ def prepare_run_dir(out: Path, cfg, sections: tuple[str, ...]) -> None:
     if out.exists() and any(out.iterdir()):
         if not config.is_file():
             raise ConfigError(f"{out}: exists and is not a unilact run directory; choose another --out")
+        from unilact.config import with_defaults
+
         old = yaml.safe_load(config.read_text())
-        for section in sections:
-            if old.get(section) != resolved.get(section):
+        for section in sections:  # a key added since the run was made counts at its default
+            if with_defaults(type(getattr(cfg, section)), old.get(section)) != resolved.get(section):
                 raise ConfigError(f"{out}: holds a run with different {section} settings; choose another --out")
         return
     out.mkdir(parents=True, exist_ok=True)

@@ -97,6 +97,7 @@ def train_lam(
     from unilact.eval.lam_quality import latent_metrics, write_lam_report
 
     out = Path(out)
+    cfg.lam_train.refuse_demo_budget("lam_train")
     _, world, _ = setup_distributed()
     if is_main():  # one rank checks the run directory and builds the cache; the others then open it
         prepare_run_dir(out, cfg, ("lam", "lam_train", "data"))

@@ -16,7 +16,7 @@ from safetensors.torch import load_file, save_file
 from unilact.config import Config, DataConfig, PolicyConfig, require_same
 from unilact.data.cache import FrameCache, default_cache_dir
 from unilact.data.lerobot import atomic_path, write_json_atomic
-from unilact.data.windows import PolicyWindows, split_episodes
+from unilact.data.windows import PolicyWindows, cap_demos, split_episodes
 from unilact.errors import ConfigError, UnilactError
 from unilact.models.policy import LATENT_INPUTS, MULTI, TARGET_CODE, LatentSpec, UniLACT
 from unilact.train.loop import collate, is_main, prepare_run_dir, setup_distributed, to_device, train
@@ -148,7 +148,10 @@ def policy_data(cache: FrameCache, cfg: Config, section: str, roles, labels: lis
     rows) the training windows carry them, unshifted; `require_labels=False` keeps the frames
     without latent labels (stage 3: every variant gets action supervision on the same frames)."""
     tcfg = getattr(cfg, section)
+    if section != "finetune":
+        tcfg.refuse_demo_budget(section)
     train_eps, val_eps = split_episodes(cache, cfg.data.holdout, seed=cfg.data.split_seed, roles=roles)
+    train_eps = cap_demos(cache, train_eps, tcfg.demos_per_task, seed=cfg.data.split_seed)  # held-out: unchanged
     if not train_eps:
         raise UnilactError(f"{cache.path}: no episodes with role {'/'.join(roles)} for {section}")
     train_set = PolicyWindows(cache, cfg.data.action_chunk, roles=roles, episodes=train_eps, labels=labels,
@@ -204,6 +207,7 @@ def pretrain(lam_run: str | Path, dataset: str | Path, out: str | Path, cfg: Con
              stop_after: int | None = None) -> Path:  # fmt: skip
     """Stage 2 into run directory `out` (resumed when it holds a checkpoint) -> out."""
     out = Path(out)
+    cfg.pretrain.refuse_demo_budget("pretrain")
     if is_main():
         prepare_run_dir(out, cfg, ("policy", "pretrain", "data"))
     cache, label_set = labelled_cache(lam_run, dataset, progress, cfg)

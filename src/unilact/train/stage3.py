@@ -3,7 +3,8 @@
 Loss = latent_weight * L_latent (the fine-tuning targets, paper: u) + arm_weight * L1(arm deltas,
 normalised) + gripper_weight * BCE(gripper). With probability `policy.latent_mask_prob` a sample's
 action queries cannot see the latent segment, so the policy also acts without decoding latents.
-Only episodes marked `demo` are used. Three starting points:
+Only episodes marked `demo` are used, at most `finetune.demos_per_task` of each task's training
+demos (a nested, fixed subset: `data.windows.cap_demos`). Three starting points:
 
 - `--init RUN2`: a stage-2 run (its LAM labels, heads and weights);
 - `--lam RUN`: from scratch, with the latent loss on that LAM's labels;
@@ -23,6 +24,7 @@ import torch.nn.functional as F
 
 from unilact.config import Config, PolicyConfig, require_same
 from unilact.data.cache import build_cache
+from unilact.data.windows import demos_per_task
 from unilact.errors import ConfigError, UnilactError
 from unilact.models.policy import TARGET_CODE, LatentSpec, UniLACT
 from unilact.train.loop import collate, is_main, prepare_run_dir, to_device, train
@@ -176,7 +178,8 @@ def finetune(dataset: str | Path, out: str | Path, cfg: Config, init: str | Path
     meta = {"stage": "finetune", "lam": str(Path(lam_run).resolve()) if lam_run else None, "label_set": label_set,
             "init": str(Path(init).resolve()) if init else None, "dataset": str(Path(dataset).resolve()),
             "data": dataclasses.asdict(cfg.data), "resolution": cache.resolution,
-            "train_episodes": train_eps, "val_episodes": val_eps, "train_samples": len(train_set)}  # fmt: skip
+            "train_episodes": train_eps, "val_episodes": val_eps, "train_samples": len(train_set),
+            "demos_per_task_cap": cfg.finetune.demos_per_task, "demos_per_task": demos_per_task(cache, train_eps)}  # fmt: skip
 
     def step_loss(m, batch, step):
         if ft_targets:

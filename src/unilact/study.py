@@ -1,0 +1,687 @@
+"""`unilact study --out DIR`: the powered, paired, multi-seed comparison of issue 14 (docs/study.md).
+
+    collect (the study's own pool) -> train-lam-MODE, label-MODE (one LAM per mode, one seed)
+      -> per variant and policy seed: pretrain-V-sS (once: stage 2 never sees the demo budget)
+      -> per demo budget B: finetune-V-Bdemos-sS (finetune.demos_per_task = B) -> eval-V-Bdemos-sS
+      -> report (report.md, study.json, success_vs_demos.png, per_task.png)
+
+It runs on the `Pipeline` runner, so an interrupted study resumes stage by stage. Each finished
+evaluation is copied at once (eval.json without videos, the run's config.yaml and config.json, no
+weights) into the results folder `--results R` (default DIR) as `R/cells/<cell>/`; a later build
+that finds a cell there with the same settings does not run it again, nor any stage only such
+cells need, so a study continues from committed results in a fresh checkout (every stage is
+reproducible from its seeds: a LAM retrained later is the same LAM).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import re
+import shutil
+import subprocess
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from unilact.config import STUDY_VARIANTS, Config, to_dict
+from unilact.data.lerobot import write_json_atomic
+from unilact.errors import ConfigError
+from unilact.pipeline import Pipeline, add_lam_stages, no_latent_cfg, with_lam_mode, with_policy_seed, write_text_atomic
+
+# Comparisons reported, in this order, for each pair whose two variants the study runs.
+PAIRS = (("unilact", "rgb"), ("unilact", "none"), ("rgb", "none"), ("unilact", "none-ft"), ("rgb", "none-ft"),
+         ("unilact", "unified"), ("unilact", "depth"), ("unilact", "rgb+depth"))  # fmt: skip
+SPLITS = ("seen", "unseen")
+# Keys that cannot change a cell's outcome, left out of the settings a finished cell is matched on.
+IGNORED = {"collect": ("workers",), "eval": ("baselines", "episodes", "videos_per_task")}
+
+
+@dataclass(frozen=True)
+class Cell:
+    """One (variant, demo budget, policy seed) of the study: one fine-tuned, evaluated policy."""
+
+    variant: str
+    budget: int | str  # demos per seen task, or "all"
+    seed: int
+
+    @property
+    def name(self) -> str:
+        return f"{self.variant}-{self.budget}demos-s{self.seed}"
+
+    @property
+    def lam_mode(self) -> str | None:
+        return STUDY_VARIANTS[self.variant]
+
+
+def study_cells(cfg: Config) -> list[Cell]:
+    """Every cell, seed-major (all variants and budgets of seed 0 first), so a partial run holds
+    complete paired comparisons at its first seeds."""
+    st = cfg.study
+    return [Cell(v, b, s) for s in range(st.seeds) for b in st.budgets for v in st.variants]
+
+
+def study_config(cfg: Config) -> Config:
+    """The config every stage of the study runs with: the preset's, with the study's pool
+    (collect.episodes_per_task, collect.demo_fraction) and evaluation episodes (eval.pipeline_episodes)."""
+    st = cfg.study
+    collect = dataclasses.replace(cfg.collect, episodes_per_task=st.pool_episodes_per_task,
+                                  demo_fraction=st.demo_fraction)  # fmt: skip
+    return dataclasses.replace(cfg, collect=collect,
+                               eval=dataclasses.replace(cfg.eval, pipeline_episodes=st.episodes_per_task))  # fmt: skip
+
+
+def pretrain_config(cfg: Config, variant: str, seed: int) -> Config:
+    return with_policy_seed(with_lam_mode(cfg, STUDY_VARIANTS[variant]), seed)
+
+
+def cell_config(cfg: Config, cell: Cell) -> Config:
+    """The config of a cell's fine-tuning and evaluation. `none` fine-tunes for pretrain.steps +
+    finetune.steps (the same total optimiser steps, `no_latent_cfg`), `none-ft` for finetune.steps."""
+    c = with_policy_seed(cfg if cell.lam_mode is None else with_lam_mode(cfg, cell.lam_mode), cell.seed)
+    demos = None if cell.budget == "all" else cell.budget
+    c = dataclasses.replace(c, finetune=dataclasses.replace(c.finetune, demos_per_task=demos))
+    return no_latent_cfg(c) if cell.variant == "none" else c
+
+
+def cell_settings(cfg: Config, cell: Cell) -> dict:
+    """What a finished cell is matched on: the cell and its resolved config (less `study` and IGNORED)."""
+    full = to_dict(cell_config(cfg, cell))
+    full.pop("study")
+    for section, keys in IGNORED.items():
+        for k in keys:
+            full[section].pop(k)
+    return json.loads(json.dumps({"cell": dataclasses.asdict(cell), "config": full}))
+
+
+# ---------------------------------------------------------------- the results folder
+
+
+def finished_cells(results: Path, cfg: Config, cells: list[Cell]) -> dict[Cell, dict]:
+    """{cell: {"eval": eval.json, "record": cell.json}} of the cells finished in `results`; a
+    finished cell with other settings is an error (one folder never mixes settings)."""
+    found = {}
+    for c in cells:
+        folder = results / "cells" / c.name
+        if not (folder / "cell.json").is_file() or not (folder / "eval.json").is_file():
+            continue
+        record = json.loads((folder / "cell.json").read_text())
+        want = cell_settings(cfg, c)
+        if record.get("settings") != want:
+            raise ConfigError(f"{folder / 'cell.json'}: a finished cell with other settings "
+                              f"({_differences(record.get('settings') or {}, want)}); use another --results, "
+                              "or delete that cell to run it again")  # fmt: skip
+        found[c] = {"record": record, "eval": json.loads((folder / "eval.json").read_text())}
+    return found
+
+
+def _differences(old: dict, new: dict, prefix: str = "") -> str:
+    """`finetune.steps: 3000 -> 2000, ...` (the first five differing dotted keys)."""
+    out = []
+    for k in sorted(set(old) | set(new)):
+        a, b = old.get(k), new.get(k)
+        if isinstance(a, dict) and isinstance(b, dict):
+            inner = _differences(a, b, f"{prefix}{k}.")
+            out += [inner] if inner else []
+        elif a != b:
+            out.append(f"{prefix}{k}: {a!r} there, {b!r} now")
+    return ", ".join(out[:5])
+
+
+def check_results_folder(out: Path, results: Path) -> None:
+    """A study folder exports into one results folder: its evaluations done earlier are skipped
+    and would never reach another one."""
+    bound = out / "results-folder.json"
+    if bound.is_file():
+        was = json.loads(bound.read_text())["results"]
+        if was != str(results.resolve()):
+            raise ConfigError(f"{out}: its finished cells were copied into {was}, not {results}; use --results {was}, "
+                              f"or copy {was}/cells into {results} and start another --out")  # fmt: skip
+
+
+def export_cell(p: Pipeline, run: Path, results: Path, cell: Cell, settings: dict) -> Path:
+    """Copy a finished cell (eval.json, the fine-tuning run's config.yaml and config.json, and
+    cell.json: its settings, demos per task and stage times) into results/cells/<cell>/ at once:
+    written into a temporary folder that is then renamed."""
+    cells = results / "cells"
+    tmp, dest = cells / f".{cell.name}.tmp", cells / cell.name
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    shutil.copy2(run / "eval" / "eval.json", tmp / "eval.json")
+    shutil.copy2(run / "finetune" / "config.yaml", tmp / "finetune-config.yaml")
+    shutil.copy2(run / "finetune" / "config.json", tmp / "finetune-meta.json")
+    meta = json.loads((run / "finetune" / "config.json").read_text())
+    wall = json.loads((run / "eval" / "eval.json").read_text()).get("wall_s")
+    seconds = {k: v.get("seconds") for k, v in p.status["stages"].items() if v.get("state") == "done"}
+    mine = {k: seconds.get(k) for k in (f"pretrain-{cell.variant}-s{cell.seed}", f"finetune-{cell.name}")}
+    record = {"cell": dataclasses.asdict(cell), "demos_per_task": meta.get("demos_per_task"),
+              "train_episodes": len(meta.get("train_episodes", [])), "val_episodes": len(meta.get("val_episodes", [])),
+              "seconds": {**mine, f"eval-{cell.name}": wall}, "git": _git_revision(), "finished": time.time(),
+              "settings": settings}  # fmt: skip
+    write_json_atomic(tmp / "cell.json", record)
+    shutil.rmtree(dest, ignore_errors=True)
+    tmp.replace(dest)
+    if not (p.out / "results-folder.json").is_file():
+        write_json_atomic(p.out / "results-folder.json", {"results": str(results.resolve())})
+    _merge_stage_seconds(results, {**seconds, f"eval-{cell.name}": wall})
+    return dest
+
+
+def _merge_stage_seconds(results: Path, seconds: dict) -> dict:
+    """results/stages.json: {stage: seconds of its last run}, kept across sessions."""
+    path = results / "stages.json"
+    merged = json.loads(path.read_text()) if path.is_file() else {}
+    merged.update({k: v for k, v in seconds.items() if v is not None})
+    write_json_atomic(path, merged)
+    return merged
+
+
+def _git_revision() -> str | None:
+    """HEAD of the source checkout (+ `-dirty` with uncommitted changes to tracked files), if any."""
+    here = Path(__file__).parent
+    try:
+        head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=here, capture_output=True, text=True, timeout=10)
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=here,
+                               capture_output=True, text=True, timeout=10)  # fmt: skip
+    except (OSError, subprocess.SubprocessError):
+        return None
+    if head.returncode:
+        return None
+    return head.stdout.strip() + ("-dirty" if dirty.stdout.strip() else "")
+
+
+# ---------------------------------------------------------------- the stages
+
+
+def build_study(out: str | Path, cfg: Config, results: str | Path | None = None, progress: bool = True) -> Pipeline:
+    """The study as pipeline stages, less every cell already finished in `results` (default `out`)
+    and every stage that only finished cells need."""
+    from unilact.pipeline import evaluate_stage
+    from unilact.sim.collect import collect
+    from unilact.train.stage2 import pretrain
+    from unilact.train.stage3 import finetune
+
+    cfg, out = study_config(cfg), Path(out)
+    results = Path(results) if results else out
+    check_results_folder(out, results)
+    data, p = out / "data", Pipeline(out, cfg, progress)
+    finished = finished_cells(results, cfg, study_cells(cfg))
+    todo = [c for c in study_cells(cfg) if c not in finished]
+    if todo:
+        p.add("collect", lambda: collect(cfg.collect, data, resume=True, progress=progress))
+    lams = add_lam_stages(p, data, cfg, [c.lam_mode for c in todo if c.lam_mode])
+    pretrained = set()
+    for c in todo:
+        run, cc = out / "runs" / c.name, cell_config(cfg, c)
+        init = out / "runs" / f"{c.variant}-s{c.seed}" / "pretrain" if c.lam_mode else None
+        if c.lam_mode and (c.variant, c.seed) not in pretrained:
+            pretrained.add((c.variant, c.seed))
+            p.add(f"pretrain-{c.variant}-s{c.seed}", lambda c=c, i=init: pretrain(
+                lams[c.lam_mode], data, i, pretrain_config(cfg, c.variant, c.seed), progress=progress))  # fmt: skip
+        p.add(f"finetune-{c.name}", lambda r=run, cc=cc, i=init: finetune(data, r / "finetune", cc, init=i,
+                                                                          progress=progress))  # fmt: skip
+
+        def evaluate(c=c, r=run, cc=cc):
+            evaluate_stage(r / "finetune", r / "eval", cc, progress, episodes=cc.eval.comparison_episodes)
+            export_cell(p, r, results, c, cell_settings(cfg, c))
+
+        p.add(f"eval-{c.name}", evaluate)
+    p.add("report", lambda: write_study_report(out, cfg, results))
+    return p
+
+
+# ---------------------------------------------------------------- statistics -> study.json
+
+
+def variant_label(cfg: Config, v: str) -> str:
+    total, ft = cfg.pretrain.steps + cfg.finetune.steps, cfg.finetune.steps
+    return {"unilact": "UniLACT (UniLARN latents)", "rgb": "RGB-only latents (Moto-style)",
+            "depth": "depth-only latents", "unified": "unified-only latents (UniSkill-style)",
+            "rgb+depth": "RGB + depth latents (alternating)", "none": f"no latent pretraining ({total:,} steps)",
+            "none-ft": f"no latent pretraining ({ft:,} steps)"}[v]  # fmt: skip
+
+
+def _seed_row(cell: Cell, found: dict) -> dict:
+    ev = found["eval"]
+    episodes = sorted({t["episodes"] for t in ev["tasks"].values()})
+    return {"seed": cell.seed, "seen": ev["seen"], "unseen": ev["unseen"], "overall": ev["overall"],
+            "episodes_per_task": episodes[0] if len(episodes) == 1 else episodes,
+            "demos_per_task": found["record"].get("demos_per_task")}  # fmt: skip
+
+
+def summarize_study(cfg: Config, found: dict[Cell, dict]) -> dict:
+    """study.json: per variant and budget the seeds' success and their mean with a t-interval;
+    the paired comparisons; seed-to-seed σ and the detectable difference; what is missing."""
+    from unilact.eval.study_stats import seed_interval
+
+    st, cells = cfg.study, study_cells(cfg)
+    variants = {}
+    for v in st.variants:
+        budgets = {}
+        for b in st.budgets:
+            rows = [_seed_row(c, found[c]) for c in cells if (c.variant, c.budget) == (v, b) and c in found]
+            budgets[str(b)] = {"seeds": rows, "seeds_expected": st.seeds,
+                               "mean": {k: seed_interval([r[k] for r in rows]) for k in ("seen", "unseen", "overall")},
+                               "demos_per_task": rows[0]["demos_per_task"] if rows else None}  # fmt: skip
+        variants[v] = {"label": variant_label(cfg, v), "lam_mode": STUDY_VARIANTS[v], "budgets": budgets}
+    missing = [dataclasses.asdict(c) for c in cells if c not in found]
+    return {"complete": not missing, "cells_expected": len(cells), "cells_finished": len(cells) - len(missing),
+            "missing": missing, "units": "success fractions in [0, 1]; ci95 = [lo, hi]",
+            "variants": variants, "comparisons": comparisons(cfg, found), "per_task": per_task(cfg, found),
+            "seed_sigma": seed_sigma(cfg, found), "lam_seed": cfg.lam_train.seed,
+            "protocol": _protocol(cfg)}  # fmt: skip
+
+
+def _seed_results(cfg: Config, found: dict, v: str, b) -> list[dict]:
+    return [found[c]["eval"] for c in study_cells(cfg) if (c.variant, c.budget) == (v, b) and c in found]
+
+
+def _pairs(cfg: Config) -> list[tuple[str, str]]:
+    return [(a, b) for a, b in PAIRS if a in cfg.study.variants and b in cfg.study.variants]
+
+
+def comparisons(cfg: Config, found: dict) -> list[dict]:
+    """Paired differences a - b per pair, budget and split, with hierarchical bootstrap 95%
+    intervals over seeds and episodes; diff and ci95 are None while either side has no seed."""
+    from unilact.eval.study_stats import hierarchical_difference
+
+    rows = []
+    for a, b in _pairs(cfg):
+        for budget in cfg.study.budgets:
+            ra, rb = _seed_results(cfg, found, a, budget), _seed_results(cfg, found, b, budget)
+            for split in SPLITS:
+                d = hierarchical_difference(ra, rb, seen=split == "seen", n_boot=cfg.study.n_boot,
+                                            seed=cfg.study.boot_seed) if ra and rb else None  # fmt: skip
+                if ra and rb and d is None:
+                    continue  # no task of this split
+                rows.append({"a": a, "b": b, "budget": str(budget), "split": split,
+                             "diff": None if d is None else d["diff"],
+                             "ci95": None if d is None else [d["lo"], d["hi"]],
+                             "differs": None if d is None else d["differs"], "seeds_a": len(ra), "seeds_b": len(rb),
+                             "episodes_per_task": None if d is None else d["episodes_per_task"]})  # fmt: skip
+    return rows
+
+
+def per_task(cfg: Config, found: dict) -> dict:
+    """{"A-B": {budget: {task: {"diff", "ci95"}}}}: the paired difference on each task alone."""
+    from unilact.eval.study_stats import hierarchical_difference
+
+    out = {}
+    for a, b in _pairs(cfg):
+        for budget in cfg.study.budgets:
+            ra, rb = _seed_results(cfg, found, a, budget), _seed_results(cfg, found, b, budget)
+            if not ra or not rb:
+                continue
+            tasks = {}
+            for t in ra[0]["tasks"]:
+                d = hierarchical_difference(ra, rb, tasks=[t], n_boot=min(cfg.study.n_boot, 2000),
+                                            seed=cfg.study.boot_seed)  # fmt: skip
+                tasks[t] = {"diff": d["diff"], "ci95": [d["lo"], d["hi"]], "seen": ra[0]["tasks"][t]["seen"]}
+            out.setdefault(f"{a} - {b}", {})[str(budget)] = tasks
+    return out
+
+
+def seed_sigma(cfg: Config, found: dict) -> dict:
+    """Seed-to-seed σ of the seen mean (std over seeds, pooled over variants), per budget and in
+    all, its evaluation-noise part, and the resulting minimum detectable difference (docs/study.md)."""
+    from unilact.eval.study_stats import evaluation_std
+
+    st = cfg.study
+    groups = {b: [[found[c]["eval"]["seen"] for c in study_cells(cfg) if (c.variant, c.budget) == (v, b) and c in found]
+                  for v in st.variants] for b in st.budgets}  # fmt: skip
+    noise = [evaluation_std(f["eval"], seen=True) for f in found.values()]
+    noise = [x for x in noise if x is not None]
+    sigma_eval = float(np.sqrt(np.mean(np.square(noise)))) if noise else None
+    out = {"alpha": 0.05, "power": 0.8, "seeds": st.seeds, "episodes_per_task": st.episodes_per_task,
+           "sigma_eval": sigma_eval, "budgets": {str(b): _sigma_row(groups[b], sigma_eval, st.seeds) for b in st.budgets}}  # fmt: skip
+    out["pooled"] = _sigma_row([g for b in st.budgets for g in groups[b]], sigma_eval, st.seeds)
+    return out
+
+
+def _sigma_row(groups: list[list[float]], sigma_eval: float | None, seeds: int) -> dict:
+    from unilact.eval.study_stats import detectable_difference, pooled_seed_std, seeds_needed
+
+    sigma, dof = pooled_seed_std(groups)
+    row = {"sigma": sigma, "dof": dof, "sigma_train": None, "mdd": None, "seeds_for_10_points": None}
+    if sigma is not None:
+        used = max(sigma, sigma_eval or 0.0)  # a measured σ below the evaluation noise is chance
+        row.update(sigma_train=float(np.sqrt(max(0.0, sigma**2 - (sigma_eval or 0.0) ** 2))),
+                   mdd=detectable_difference(used, seeds), seeds_for_10_points=seeds_needed(used, 0.10))  # fmt: skip
+    return row
+
+
+def _protocol(cfg: Config) -> dict:
+    from unilact.sim.metaworld import resolve_tasks
+
+    tasks = resolve_tasks(cfg.collect.tasks)
+    seen = [t for t in tasks if t in resolve_tasks(cfg.collect.seen_tasks)]
+    demos = round(cfg.collect.demo_fraction * cfg.collect.episodes_per_task)
+    held = min(demos - 1, max(1, round(cfg.data.holdout * demos))) if cfg.data.holdout > 0 and demos > 1 else 0
+    return {"tasks": tasks, "seen_tasks": seen, "unseen_tasks": [t for t in tasks if t not in seen],
+            "pool_episodes_per_task": cfg.collect.episodes_per_task, "demos_per_seen_task": demos,
+            "held_out_demos_per_seen_task": held, "training_demos_per_seen_task": demos - held,
+            "eval_episodes_per_task": cfg.study.episodes_per_task, "eval_seed": cfg.eval.seed,
+            "seeds": cfg.study.seeds, "budgets": [str(b) for b in cfg.study.budgets],
+            "steps": {"lam": cfg.lam_train.steps, "pretrain": cfg.pretrain.steps, "finetune": cfg.finetune.steps}}  # fmt: skip
+
+
+# ---------------------------------------------------------------- report.md and plots
+
+
+def write_study_report(out: Path, cfg: Config, results: Path | None = None) -> Path:
+    """report.md, study.json, success_vs_demos.png and per_task.png from every finished cell in
+    `results` (default `out`), into `out` and `results`; missing cells are listed as missing."""
+    out = Path(out)
+    results = Path(results) if results else out
+    found = finished_cells(results, cfg, study_cells(cfg))
+    summary = summarize_study(cfg, found)
+    summary["stage_seconds"] = stage_seconds(out, results)
+    text = study_markdown(cfg, summary)
+    for folder in dict.fromkeys([out, results]):
+        folder.mkdir(parents=True, exist_ok=True)
+        write_json_atomic(folder / "study.json", summary)
+        plot_success_vs_demos(cfg, summary, folder / "success_vs_demos.png")
+        plot_per_task(cfg, summary, folder / "per_task.png")
+        write_text_atomic(folder / "report.md", text)
+    return out / "report.md"
+
+
+def stage_seconds(out: Path, results: Path) -> dict:
+    """{stage: seconds}: results/stages.json (earlier sessions) updated with out/pipeline.json's
+    finished stages (this one)."""
+    status = out / "pipeline.json"
+    done = json.loads(status.read_text())["stages"] if status.is_file() else {}
+    now = {k: v["seconds"] for k, v in done.items() if v.get("state") == "done" and k != "report"}
+    return _merge_stage_seconds(results, now) if now or (results / "stages.json").is_file() else {}
+
+
+def _pct(x: float | None) -> str:
+    return "–" if x is None else f"{100 * x:.1f}"
+
+
+def _interval(m: dict) -> str:
+    if m["mean"] is None:
+        return "missing"
+    if m["lo"] is None:
+        return f"{_pct(m['mean'])} (1 seed)"
+    return f"{_pct(m['mean'])} [{_pct(m['lo'])}, {_pct(m['hi'])}]"
+
+
+def _budget_label(summary: dict, budget: str) -> str:
+    """`10`, or `all (42)` with the number of training demos per seen task a finished cell used."""
+    if budget != "all":
+        return budget
+    for v in summary["variants"].values():
+        demos = v["budgets"][budget]["demos_per_task"]
+        if demos:
+            counts = sorted(set(demos.values()))
+            return f"all ({counts[0] if len(counts) == 1 else f'{counts[0]}–{counts[-1]}'})"
+    return f"all (≈ {summary['protocol']['training_demos_per_seen_task']})"
+
+
+def _difference(row: dict) -> str:
+    if row["diff"] is None:
+        return "missing"
+    lo, hi = row["ci95"]
+    text = f"{100 * row['diff']:+.1f} [{100 * lo:+.1f}, {100 * hi:+.1f}]"
+    return text if row["differs"] else f"{text}, no difference"
+
+
+def verdict(cfg: Config, summary: dict) -> str:
+    """One sentence from the paired intervals alone: a difference whose interval contains 0 is
+    no difference; a partial study says so first."""
+    rows = [r for r in summary["comparisons"] if r["diff"] is not None]
+    scale = f"{cfg.study.seeds} policy seeds × {cfg.study.episodes_per_task} episodes per task"
+    lead = "" if summary["complete"] else (f"Partial results ({summary['cells_finished']} of "
+                                            f"{summary['cells_expected']} cells), so provisional: ")  # fmt: skip
+    if not rows:
+        return lead + "no comparison has results on both sides yet, so nothing can be concluded."
+    subject = "unilact" if any(r["a"] == "unilact" for r in rows) else None
+    mine = [r for r in rows if subject is None or r["a"] == subject]
+    who = variant_label(cfg, subject) if subject else "no variant"
+    against = _and(list(dict.fromkeys(variant_label(cfg, r["b"]) for r in mine)))
+
+    def clause(direction: str, picked: list[dict]) -> str:
+        by_b: dict[str, list[dict]] = {}
+        for r in picked:
+            by_b.setdefault(r["b"], []).append(r)
+        return f"{direction} " + "; ".join(
+            f"{variant_label(cfg, b)} on " + _and([f"{r['split']} tasks at {_demos(r['budget'])} ({_difference(r)} points)"
+                                                 for r in rs]) for b, rs in by_b.items())  # fmt: skip
+
+    better = [r for r in mine if r["differs"] and r["diff"] > 0]
+    worse = [r for r in mine if r["differs"] and r["diff"] < 0]
+    if not better and not worse:
+        return (f"{lead}{who} shows no difference at this scale ({scale}) from {against}: every one of its "
+                f"{len(mine)} paired 95% intervals (seen and unseen tasks, every demo budget) contains 0.")  # fmt: skip
+    parts = ([clause("above", better)] if better else []) + ([clause("below", worse)] if worse else [])
+    rest = len(mine) - len(better) - len(worse)
+    tail = f", and shows no difference at this scale in its other {rest} comparisons (intervals contain 0)" if rest else ""
+    return f"{lead}{who} is {', and '.join(parts)}{tail} ({scale})."
+
+
+def _demos(budget: str) -> str:
+    return "1 demo per task" if str(budget) == "1" else f"{budget} demos per task"
+
+
+def _and(items: list[str]) -> str:
+    return items[0] if len(items) == 1 else ", ".join(items[:-1]) + " and " + items[-1]
+
+
+def study_markdown(cfg: Config, s: dict) -> str:
+    """The report's text (tables from study.json's content)."""
+    status = "complete" if s["complete"] else f"PARTIAL: {s['cells_finished']} of {s['cells_expected']} cells"
+    lines = [f"# Study: does depth-aware latent pretraining help? ({status})", ""]
+    if not s["complete"]:
+        lines += [f"**Partial results: {len(s['missing'])} of {s['cells_expected']} (variant, budget, seed) cells are "
+                  "missing** (listed at the end); means, intervals and the verdict cover the finished cells only.", ""]  # fmt: skip
+    lines += [f"**Verdict.** {verdict(cfg, s)}", ""]
+    lines += _protocol_lines(cfg, s) + _success_lines(cfg, s) + _comparison_lines(cfg, s) + _sigma_lines(cfg, s)
+    lines += ["## Plots", "", "![success vs demos per task](success_vs_demos.png)", "",
+              "![per-task paired differences](per_task.png)", ""]  # fmt: skip
+    lines += _cost_lines(cfg, s) + _missing_lines(s)
+    return "\n".join(lines) + "\n"
+
+
+def _protocol_lines(cfg: Config, s: dict) -> list[str]:
+    pr = s["protocol"]
+    budgets = ", ".join(_budget_label(s, b) for b in pr["budgets"])
+    return ["## Protocol and scale", "",
+            f"- Dataset: the study's own, {pr['pool_episodes_per_task']} scripted-expert episodes of each of "
+            f"{len(pr['tasks'])} tasks ({cfg.collect.camera} camera, {cfg.collect.resolution} px RGB-D, cached at "
+            f"{cfg.data.resolution} px). Seen tasks ({', '.join(pr['seen_tasks']) or 'none'}): "
+            f"{pr['demos_per_seen_task']} action-labelled demos each, {pr['held_out_demos_per_seen_task']} of them held "
+            f"out of every stage ({cfg.data.holdout:.0%} of each task's demos and videos, split seed "
+            f"{cfg.data.split_seed}); unseen tasks ({', '.join(pr['unseen_tasks']) or 'none'}): action-free video only.",
+            f"- Demo budgets per seen task: {budgets} (`finetune.demos_per_task`): nested subsets of the training demos, "
+            "the same for every variant and seed; the held-out episodes never change. The demos a budget leaves out "
+            "are still non-held-out frames that stages 1–2 use as action-free video.",
+            f"- One LAM per latent mode, trained once ({pr['steps']['lam']:,} steps, seed {s['lam_seed']}, fixed for "
+            "every policy seed) on every non-held-out episode, video and demo frames, without actions.",
+            f"- Policy seeds 0–{cfg.study.seeds - 1} (stage-2 and stage-3 seeds). Pretrained variants: "
+            f"{pr['steps']['pretrain']:,} steps of latent pretraining (once per seed, whatever the budget) + "
+            f"{pr['steps']['finetune']:,} of fine-tuning; " + ", ".join(f"`{v}` = {variant_label(cfg, v)}"
+            for v in cfg.study.variants if STUDY_VARIANTS[v] is None) + " (fine-tuned from scratch).",
+            f"- Evaluation: {pr['eval_episodes_per_task']} episodes per task on layout seeds disjoint from collection "
+            f"(eval.seed {pr['eval_seed']}), the same layouts for every policy (paired), {cfg.eval.max_steps}-step "
+            "limit, success = the env's success flag. All settings: `config.yaml`; every cell's own in "
+            "`cells/<cell>/`.", ""]  # fmt: skip
+
+
+def _success_lines(cfg: Config, s: dict) -> list[str]:
+    lines = ["## Success rates (%)", "",
+             "Mean over policy seeds of the mean over tasks; in brackets the 95% Student-t interval over seeds, "
+             "mean ± t(0.975, S−1) · sd / √S.", "",
+             "| variant | demos per task | seeds | seen | unseen | overall |", "|---|---|---|---|---|---|"]  # fmt: skip
+    for entry in s["variants"].values():
+        for b, cell in entry["budgets"].items():
+            m = cell["mean"]
+            lines.append(f"| {entry['label']} | {_budget_label(s, b)} | {len(cell['seeds'])} of {cell['seeds_expected']} "
+                         f"| {_interval(m['seen'])} | {_interval(m['unseen'])} | {_interval(m['overall'])} |")  # fmt: skip
+    return [*lines, ""]
+
+
+def _comparison_lines(cfg: Config, s: dict) -> list[str]:
+    lines = ["## Paired differences (percentage points)", "",
+             "a − b of the mean over tasks of the per-task success rate (each variant averaged over its seeds), "
+             "with a hierarchical paired-bootstrap 95% interval: each of the "
+             f"{cfg.study.n_boot:,} replicates resamples each variant's seeds with replacement and the episode indices "
+             "within each task, the same indices for both variants (every policy ran the same layout seeds). "
+             "An interval that contains 0 is no difference.", "",
+             "| a − b | demos per task | seen | unseen |", "|---|---|---|---|"]  # fmt: skip
+    rows = {(r["a"], r["b"], r["budget"], r["split"]): r for r in s["comparisons"]}
+    for a, b in _pairs(cfg):
+        for budget in (str(x) for x in cfg.study.budgets):
+            cells = [_difference(rows[(a, b, budget, sp)]) if (a, b, budget, sp) in rows else "– (no task)" for sp in SPLITS]
+            lines.append(f"| {variant_label(cfg, a)} − {variant_label(cfg, b)} | {_budget_label(s, budget)} | "
+                         f"{cells[0]} | {cells[1]} |")  # fmt: skip
+    return [*lines, ""]
+
+
+def _sigma_lines(cfg: Config, s: dict) -> list[str]:
+    sg = s["seed_sigma"]
+    pooled = sg["pooled"]
+    lines = ["## Seed-to-seed variation and the detectable difference", ""]
+    if pooled["sigma"] is None:
+        return [*lines, "Not measurable yet: no (variant, budget) has two finished seeds.", ""]
+    lines += [f"σ = std over seeds of a policy's seen mean, pooled over variants (and budgets), "
+              f"sqrt(Σ (x − x̄_group)² / Σ (S_group − 1)): **{_pct(pooled['sigma'])} points** ({pooled['dof']} degrees of "
+              f"freedom). Evaluation noise alone, sqrt(Σ_t p_t(1 − p_t)/n) / K over the K seen tasks at n = "
+              f"{sg['episodes_per_task']} episodes, is {_pct(sg['sigma_eval'])} points, leaving σ_train = sqrt(σ² − "
+              f"σ_eval²) = {_pct(pooled['sigma_train'])} points of training-seed spread.", "",
+              f"Minimum detectable difference of two variants' seen means at α = 0.05 (two-sided) and 80% power, "
+              f"with S = {sg['seeds']} seeds each: MDD = (z_0.975 + z_0.80) · σ · sqrt(2 / S) = 2.80 · σ · sqrt(2 / S) "
+              f"(σ at least the evaluation noise; a normal approximation, optimistic at few seeds; the paired "
+              f"intervals above, which remove the layout variance both variants share, are what the verdict uses). "
+              f"Seeds per variant for a 10-point MDD: ⌈2 · 2.80² · σ² / 0.10²⌉.", "",
+              "| demos per task | σ (points) | σ_train | MDD (points) | seeds for a 10-point MDD |", "|---|---|---|---|---|"]  # fmt: skip
+    for key, row in [*sg["budgets"].items(), ("pooled", pooled)]:
+        label = "all budgets, pooled" if key == "pooled" else _budget_label(s, key)
+        lines.append(f"| {label} | {_pct(row['sigma'])} | {_pct(row['sigma_train'])} | {_pct(row['mdd'])} | "
+                     f"{row['seeds_for_10_points'] or '–'} |")  # fmt: skip
+    return [*lines, ""]
+
+
+def stage_kind(name: str) -> str:
+    """`finetune-none-ft-10demos-s2` -> `finetune none-ft`, `eval-…` -> `eval`, `pretrain-rgb-s1` -> `pretrain rgb`."""
+    m = re.match(r"(finetune|eval)-(.+)-\w+demos-s\d+$", name)
+    if m:
+        return "eval" if m[1] == "eval" else f"finetune {m[2]}"
+    m = re.match(r"pretrain-(.+)-s\d+$", name)
+    return f"pretrain {m[1]}" if m else name
+
+
+def _cost_lines(cfg: Config, s: dict) -> list[str]:
+    seconds = s["stage_seconds"]
+    if not seconds:
+        return ["## What it cost", "", "No stage time recorded yet.", ""]
+    kinds: dict[str, list[float]] = {}
+    for name, sec in seconds.items():
+        kinds.setdefault(stage_kind(name), []).append(sec)
+    total = sum(seconds.values())
+    lines = ["## What it cost", "",
+             f"Wall time of the stages on this machine: **{_duration(total)}** for the "
+             f"{len(seconds)} stages recorded (`pipeline.json`; across sessions `stages.json` keeps each stage's last "
+             "run, so a stage re-run in a later session, e.g. the LAMs needed again by unfinished cells, counts once).",
+             "", "| stage | runs | min per run | min in all |", "|---|---|---|---|"]  # fmt: skip
+    for kind, secs in kinds.items():
+        lines.append(f"| {kind} | {len(secs)} | {np.mean(secs) / 60:.1f} | {sum(secs) / 60:.1f} |")
+    lines.append("")
+    if s["missing"] and "eval" in kinds:
+        mean = {k: float(np.mean(v)) for k, v in kinds.items()}
+        left = sum(mean.get(f"finetune {m['variant']}", 0.0) + mean["eval"] for m in s["missing"])
+        lines += [f"At these means the {len(s['missing'])} missing cells need about {_duration(left)} more of "
+                  "fine-tuning and evaluation (a new session also redoes the collection, LAMs, labels and "
+                  "pretraining that they need).", ""]  # fmt: skip
+    return lines
+
+
+def _duration(seconds: float) -> str:
+    return f"{seconds / 60:.1f} min" if seconds < 3600 else f"{seconds / 3600:.1f} h ({seconds / 60:.0f} min)"
+
+
+def _missing_lines(s: dict) -> list[str]:
+    if not s["missing"]:
+        return ["Every (variant, budget, seed) cell finished.", ""]
+    lines = [f"## Missing cells ({len(s['missing'])} of {s['cells_expected']})", ""]
+    return lines + [f"- {m['variant']}, {_demos(m['budget'])}, seed {m['seed']}" for m in s["missing"]] + [""]
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _demos_x(s: dict, budget: str) -> float:
+    """x of a budget: the mean over tasks of the demos its finished cells used, else the cap."""
+    for v in s["variants"].values():
+        demos = v["budgets"][budget]["demos_per_task"]
+        if demos:
+            return float(np.mean(list(demos.values())))
+    return float(budget) if budget != "all" else float(s["protocol"]["training_demos_per_seen_task"])
+
+
+def plot_success_vs_demos(cfg: Config, s: dict, path: Path) -> None:
+    """Success (seen / unseen / overall) vs demos per seen task, one line per variant, the
+    t-interval over seeds as a band; missing cells are gaps."""
+    plt = _plt()
+    budgets = [str(b) for b in cfg.study.budgets]
+    x = np.array([_demos_x(s, b) for b in budgets])
+    fig, axes = plt.subplots(1, 3, figsize=(12, 3.4), sharey=True)
+    for ax, split in zip(axes, ("seen", "unseen", "overall"), strict=True):
+        for entry in s["variants"].values():
+            m = [entry["budgets"][b]["mean"][split] for b in budgets]
+            y = np.array([np.nan if r["mean"] is None else 100 * r["mean"] for r in m])
+            lo = np.array([np.nan if r["lo"] is None else 100 * r["lo"] for r in m])
+            hi = np.array([np.nan if r["hi"] is None else 100 * r["hi"] for r in m])
+            (line,) = ax.plot(x, y, "o-", label=entry["label"])
+            ax.fill_between(x, lo, hi, color=line.get_color(), alpha=0.2, linewidth=0)
+        ax.set_title(f"{'all' if split == 'overall' else split} tasks")
+        ax.set_ylim(-5, 105)
+        ax.set_xlabel("demos per seen task")
+        ax.set_xticks(x, [_budget_label(s, b) for b in budgets])
+    axes[0].set_ylabel("success % (mean over seeds, 95% t-band)")
+    axes[0].legend(fontsize=7)
+    if not s["complete"]:
+        fig.suptitle(f"PARTIAL: {s['cells_finished']} of {s['cells_expected']} cells", color="red")
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+
+
+def plot_per_task(cfg: Config, s: dict, path: Path) -> None:
+    """Per-task paired differences (points, bootstrap 95% bars), one panel per budget, one colour per pair."""
+    plt = _plt()
+    budgets = [str(b) for b in cfg.study.budgets]
+    tasks = s["protocol"]["seen_tasks"] + s["protocol"]["unseen_tasks"]
+    fig, axes = plt.subplots(len(budgets), 1, figsize=(max(7, 0.9 * len(tasks)), 2.8 * len(budgets)), squeeze=False)
+    pairs = list(s["per_task"])
+    for ax, budget in zip(axes[:, 0], budgets, strict=True):
+        for k, pair in enumerate(pairs):
+            rows = s["per_task"][pair].get(budget, {})
+            xs = [i + (k - (len(pairs) - 1) / 2) * 0.12 for i, t in enumerate(tasks) if t in rows]
+            d = np.array([100 * rows[t]["diff"] for t in tasks if t in rows])
+            ci = np.array([[100 * rows[t]["ci95"][0], 100 * rows[t]["ci95"][1]] for t in tasks if t in rows]).reshape(-1, 2)
+            a, b = pair.split(" - ")
+            ax.errorbar(xs, d, yerr=[d - ci[:, 0], ci[:, 1] - d], fmt="o", ms=4, capsize=2,
+                        label=f"{variant_label(cfg, a)} − {variant_label(cfg, b)}")  # fmt: skip
+        ax.axhline(0, color="grey", linewidth=0.8)
+        ax.axvline(len(s["protocol"]["seen_tasks"]) - 0.5, color="grey", linestyle=":", linewidth=0.8)
+        ax.set_xticks(range(len(tasks)), [t.removesuffix("-v3") for t in tasks], rotation=30, ha="right", fontsize=7)
+        ax.set_ylabel("difference (points)")
+        ax.set_title(f"{_demos(_budget_label(s, budget))} (left of the dotted line: seen tasks)", fontsize=9)
+    if pairs:
+        axes[0, 0].legend(fontsize=7)
+    else:
+        axes[0, 0].text(0.5, 0.5, "no pair with results on both sides yet", ha="center", transform=axes[0, 0].transAxes)
+    if not s["complete"]:
+        fig.suptitle(f"PARTIAL: {s['cells_finished']} of {s['cells_expected']} cells", color="red")
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)

@@ -1,0 +1,291 @@
+"""`unilact study`: demo budgets, the stages it schedules, committed cells across sessions, its report."""
+
+import dataclasses
+import json
+import shutil
+import zlib
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from test_paired import result
+from unilact.config import load_config
+from unilact.data.windows import cap_demos, demos_per_task, split_episodes
+from unilact.errors import ConfigError
+from unilact.study import Cell, build_study, cell_config, cell_settings, study_cells, study_config, verdict
+
+# ---------------------------------------------------------------- demo budgets (finetune.demos_per_task)
+
+
+def fake_cache(per_task: dict[str, tuple[int, int]]):
+    """A stand-in with `.episodes` only: per task (demos, videos), interleaved as a collector writes them."""
+    eps = [{"task_name": t, "role": "demo" if k < d else "video"} for t, (d, v) in per_task.items() for k in range(d + v)]
+    return SimpleNamespace(episodes=eps)
+
+
+def test_demo_cap_is_per_task_nested_and_never_touches_held_out_episodes():
+    cache = fake_cache({"reach-v3": (50, 50), "push-v3": (50, 50), "drawer-close-v3": (0, 100)})
+    train, held = split_episodes(cache, 0.15, seed=0, roles=("demo",))
+    assert demos_per_task(cache, train) == {"reach-v3": 42, "push-v3": 42}
+    kept = {n: cap_demos(cache, train, n, seed=0) for n in (1, 5, 10, 42, 100)}
+    for n, eps in kept.items():
+        assert demos_per_task(cache, eps) == {"reach-v3": min(n, 42), "push-v3": min(n, 42)}  # per task
+        assert set(eps) <= set(train) and not set(eps) & set(held)  # drawn from the training split only
+    assert set(kept[1]) < set(kept[5]) < set(kept[10]) < set(kept[42]) == set(train)  # nested
+    assert cap_demos(cache, train, None) == train and cap_demos(cache, train, 10, seed=0) == kept[10]  # fixed
+    assert cap_demos(cache, train, 10, seed=1) != kept[10]  # the order comes from the split seed
+    # video episodes pass unchanged; the held-out split of stages 1-2 (all roles) is the same with any cap
+    everything, held_all = split_episodes(cache, 0.15, seed=0)
+    capped = cap_demos(cache, everything, 3)
+    assert [i for i in capped if cache.episodes[i]["role"] == "video"] == [
+        i for i in everything if cache.episodes[i]["role"] == "video"]  # fmt: skip
+    assert set(held) <= set(held_all)
+
+
+def test_demo_budget_is_a_fine_tuning_key_only(tmp_path):
+    from unilact.train.stage1 import train_lam
+    from unilact.train.stage2 import pretrain
+
+    with pytest.raises(ConfigError, match="pretrain.demos_per_task=3: stage 2 trains on every non-held-out"):
+        pretrain(tmp_path / "lam", tmp_path / "d", tmp_path / "p", load_config("smoke", ["pretrain.demos_per_task=3"]))
+    with pytest.raises(ConfigError, match="lam_train.demos_per_task=3: stage 1"):
+        train_lam(tmp_path / "d", tmp_path / "l", load_config("smoke", ["lam_train.demos_per_task=3"]))
+    with pytest.raises(ConfigError, match="demos_per_task=0 must be >= 1"):
+        load_config("smoke", ["finetune.demos_per_task=0"])
+    assert not (tmp_path / "p").exists() and not (tmp_path / "l").exists()  # refused before any run folder
+
+
+def test_finetune_keeps_the_budget_and_records_it(tmp_path, text_dir):
+    from test_lerobot import make_episode, write_dataset
+    from test_policy import stage_cfg
+    from unilact.data.cache import build_cache
+    from unilact.train.stage2 import policy_data
+    from unilact.train.stage3 import finetune
+
+    rng = np.random.default_rng(0)
+    dataset = write_dataset(tmp_path / "ds", [make_episode(rng, t=12, index=i, role="demo") for i in range(8)])
+    cfg = stage_cfg(text_dir, steps=1, holdout=0.25)  # per task 4 demos: 1 held out, 3 to fine-tune on
+    cache = build_cache(dataset, None, cfg.data, progress=False)
+    *_, train_all, val_all, _ = policy_data(cache, cfg, "finetune", ("demo",), [], require_labels=False)
+    capped = dataclasses.replace(cfg, finetune=dataclasses.replace(cfg.finetune, demos_per_task=2))
+    meta = json.loads((finetune(dataset, tmp_path / "ft", capped, progress=False) / "config.json").read_text())
+    assert demos_per_task(cache, train_all) == {"task-0": 3, "task-1": 3}
+    assert meta["demos_per_task"] == {"task-0": 2, "task-1": 2} and meta["demos_per_task_cap"] == 2
+    assert meta["val_episodes"] == val_all and set(meta["train_episodes"]) < set(train_all)
+    assert "Demos per task (at most 2" in (tmp_path / "ft" / "report.md").read_text()
+
+
+# ---------------------------------------------------------------- the study's config and stages
+
+
+def test_study_config_section_and_misspelt_keys():
+    cfg = load_config("cpu")
+    assert (cfg.study.seeds, cfg.study.budgets, cfg.study.episodes_per_task) == (3, [10, "all"], 50)
+    assert cfg.study.variants[:3] == ["unilact", "rgb", "none"]
+    eff = study_config(cfg)
+    assert (eff.collect.episodes_per_task, eff.collect.demo_fraction, eff.eval.comparison_episodes) == (100, 0.5, 50)
+    with pytest.raises(ConfigError, match=r"unknown key 'study.seed'.*did you mean 'study.seeds'"):
+        load_config("cpu", ["study.seed=3"])
+    with pytest.raises(ConfigError, match="study.budgets"):
+        load_config("cpu", ["study.budgets=[10,most]"])
+    with pytest.raises(ConfigError, match="study.variants"):
+        load_config("cpu", ["study.variants=[unilact,moto]"])
+
+
+def test_cell_configs_vary_seed_budget_and_steps():
+    cfg = study_config(load_config("smoke"))
+    uni, none, none_ft = (cell_config(cfg, Cell(v, 1, 1)) for v in ("unilact", "none", "none-ft"))
+    assert uni.lam.mode == "unilarn" and (uni.pretrain.seed, uni.finetune.seed, uni.finetune.demos_per_task) == (1, 1, 1)
+    assert none.finetune.steps == cfg.pretrain.steps + cfg.finetune.steps  # the same total optimiser steps
+    assert none_ft.finetune.steps == cfg.finetune.steps  # the same action steps
+    assert cell_config(cfg, Cell("rgb", "all", 0)).finetune.demos_per_task is None
+    assert cell_config(cfg, Cell("rgb", "all", 0)).lam.mode == "rgb" and cfg.lam_train.seed == 0  # one LAM seed
+
+
+def names(p) -> list[str]:
+    return [n for n, _ in p.stages]
+
+
+def test_the_study_schedules_one_lam_per_mode_and_one_pretraining_per_seed(tmp_path):
+    stages = names(build_study(tmp_path, load_config("smoke"), progress=False))
+    cells = study_cells(load_config("smoke"))
+    assert len(cells) == 4 * 2 * 2 and stages[0] == "collect" and stages[-1] == "report"
+    assert stages[1:5] == ["train-lam-unilarn", "label-unilarn", "train-lam-rgb", "label-rgb"]
+    assert [n for n in stages if n.startswith("pretrain-")] == [
+        "pretrain-unilact-s0", "pretrain-rgb-s0", "pretrain-unilact-s1", "pretrain-rgb-s1"]  # fmt: skip
+    assert [n for n in stages if n.startswith("eval-")] == [f"eval-{c.name}" for c in cells]
+    assert "finetune-none-ft-alldemos-s1" in stages and not any(n.startswith("pretrain-none") for n in stages)
+    assert not tmp_path.joinpath("config.yaml").exists()  # building (e.g. --list) writes nothing
+
+
+def finish(results, cfg, cell: Cell, seen_rate=0.5, seed0=0, rng=None):
+    """Write `cell` as finished into results/cells/, as export_cell does (its settings, an eval.json)."""
+    folder = results / "cells" / cell.name
+    folder.mkdir(parents=True, exist_ok=True)
+    rng = rng or np.random.default_rng(zlib.crc32(cell.name.encode()))
+    r = result({t: list(rng.random(10) < seen_rate * (t == "reach-v3")) for t in ("reach-v3", "drawer-close-v3")},
+               {"reach-v3"}, seed0=seed0)  # fmt: skip
+    (folder / "eval.json").write_text(json.dumps(r))
+    demos = {"reach-v3": 1 if cell.budget == 1 else 2}
+    (folder / "cell.json").write_text(json.dumps({"cell": cell.__dict__, "settings": cell_settings(cfg, cell),
+                                                  "demos_per_task": demos}))  # fmt: skip
+
+
+def test_cells_finished_in_the_results_folder_are_not_scheduled_again(tmp_path):
+    raw = load_config("smoke")
+    cfg, results = study_config(raw), tmp_path / "committed"
+    for c in study_cells(cfg):
+        if c.variant == "rgb" or c.seed == 0:
+            finish(results, cfg, c)
+    stages = names(build_study(tmp_path / "s", raw, results=results, progress=False))
+    assert not any("rgb" in n for n in stages)  # every rgb cell is done: no LAM, labels, pretraining
+    assert not any(n.endswith("-s0") for n in stages)  # nor anything of seed 0
+    assert stages[:3] == ["collect", "train-lam-unilarn", "label-unilarn"] and "pretrain-unilact-s1" in stages
+    assert [n for n in stages if n.startswith("eval-")] == [
+        f"eval-{v}-{b}demos-s1" for b in (1, "all") for v in ("unilact", "none", "none-ft")]  # fmt: skip
+    for c in study_cells(cfg):
+        finish(results, cfg, c)
+    assert names(build_study(tmp_path / "s2", raw, results=results, progress=False)) == ["report"]
+    # a finished cell of other settings is an error naming the key, never silently mixed in or overwritten
+    with pytest.raises(ConfigError, match=r"unilact-1demos-s0/cell.json: a finished cell with other settings "
+                                          r"\(config.finetune.steps: 20 there, 21 now"):  # fmt: skip
+        build_study(tmp_path / "s3", load_config("smoke", ["finetune.steps=21"]), results=results, progress=False)
+    more = names(build_study(tmp_path / "s4", load_config("smoke", ["study.seeds=3"]), results=results, progress=False))
+    assert [n for n in more if n.startswith("eval-")] == [  # a third seed: only its cells
+        f"eval-{v}-{b}demos-s2" for b in (1, "all") for v in ("unilact", "rgb", "none", "none-ft")]  # fmt: skip
+
+
+@pytest.fixture
+def fake_stages(monkeypatch):
+    """Every stage function of the study replaced by one that writes what the next stage reads."""
+    from unilact import pipeline
+    from unilact.sim import collect
+    from unilact.train import stage1, stage2, stage3
+
+    calls = []
+    rng = np.random.default_rng(0)
+
+    def fake_finetune(data, out, cfg, init=None, progress=True):
+        out.mkdir(parents=True)
+        (out / "config.yaml").write_text("finetune: {}\n")
+        demos = {"reach-v3": cfg.finetune.demos_per_task or 2}
+        (out / "config.json").write_text(json.dumps({"demos_per_task": demos, "train_episodes": [0], "val_episodes": [1]}))
+        calls.append(("finetune", out.parent.name, cfg.finetune.steps, init is not None))
+
+    def fake_eval(run, out, cfg, progress, episodes=None):
+        out.mkdir(parents=True)
+        p = 0.8 if "unilact" in str(run) else 0.3
+        r = result({t: list(rng.random(episodes) < p) for t in ("reach-v3", "drawer-close-v3")}, {"reach-v3"})
+        (out / "eval.json").write_text(json.dumps({**r, "wall_s": 1.0}))
+
+    monkeypatch.setattr(collect, "collect", lambda *a, **k: calls.append(("collect",)))
+    monkeypatch.setattr(stage1, "train_lam", lambda data, run, cfg, progress: calls.append(("lam", cfg.lam.mode)))
+    monkeypatch.setattr(stage1, "ensure_labels", lambda *a, **k: None)
+    monkeypatch.setattr(stage2, "pretrain", lambda lam, data, out, cfg, progress: calls.append(("pretrain", out)))
+    monkeypatch.setattr(stage3, "finetune", fake_finetune)
+    monkeypatch.setattr(pipeline, "evaluate_stage", fake_eval)
+    return calls
+
+
+def test_a_study_exports_each_cell_and_reports_partial_results_as_partial(tmp_path, fake_stages, capsys):
+    from unilact.cli import main
+
+    cfg = load_config("smoke", ["study.episodes_per_task=20"])
+    results = tmp_path / "committed"
+    build_study(tmp_path / "s", cfg, results=results, progress=False).run()
+    cells = study_cells(cfg)
+    assert sorted(p.name for p in (results / "cells").iterdir()) == sorted(c.name for c in cells)  # no .tmp left
+    record = json.loads((results / "cells" / "none-1demos-s1" / "cell.json").read_text())
+    assert record["demos_per_task"] == {"reach-v3": 1} and record["settings"] == cell_settings(study_config(cfg),
+                                                                                              Cell("none", 1, 1))  # fmt: skip
+    assert ("finetune", "none-1demos-s1", 40, False) in fake_stages  # none: pretrain + finetune steps, from scratch
+    assert not list(results.glob("cells/*/*.safetensors")) and (results / "stages.json").is_file()
+    s = json.loads((results / "study.json").read_text())
+    assert s["complete"] and set(s["variants"]) == {"unilact", "rgb", "none", "none-ft"}
+    row = s["variants"]["unilact"]["budgets"]["1"]["seeds"][0]
+    assert set(row) >= {"seed", "seen", "unseen", "overall", "episodes_per_task"} and row["episodes_per_task"] == 20
+    c = next(c for c in s["comparisons"] if (c["a"], c["b"], c["budget"], c["split"]) == ("unilact", "rgb", "1", "seen"))
+    assert c["diff"] > 0 and c["ci95"][0] > 0 and c["differs"]  # 80% vs 30%: told apart
+    text = (results / "report.md").read_text()
+    assert "(complete)" in text and "UniLACT (UniLARN latents) is above" in text
+    assert (results / "success_vs_demos.png").is_file() and (results / "per_task.png").is_file()
+    assert (tmp_path / "s" / "report.md").read_text() == text
+    with pytest.raises(ConfigError, match="its finished cells were copied into"):  # its skipped evals would never reach it
+        build_study(tmp_path / "s", cfg, results=tmp_path / "elsewhere", progress=False)
+    # a later session: two cells lost; the report from what is there says it is partial
+    for name in ("rgb-alldemos-s1", "none-1demos-s0"):
+        shutil.rmtree(results / "cells" / name)
+    assert main(["study", "--preset", "smoke", "study.episodes_per_task=20", "--out", str(tmp_path / "fresh"),
+                 "--results", str(results), "--report-only"]) == 0  # fmt: skip
+    text = (results / "report.md").read_text()
+    s = json.loads((results / "study.json").read_text())
+    assert not s["complete"] and s["cells_finished"] == 14
+    assert {"variant": "rgb", "budget": "all", "seed": 1} in s["missing"]
+    assert "PARTIAL: 14 of 16 cells" in text and "- rgb, all demos per task, seed 1" in text
+    assert "Partial results (14 of 16 cells), so provisional" in text
+    assert "| RGB-only latents (Moto-style) | all (2) | 1 of 2 |" in text
+    capsys.readouterr()
+    assert main(["study", "--preset", "smoke", "study.episodes_per_task=20", "--out", str(tmp_path / "fresh"),
+                 "--results", str(results), "--list"]) == 0  # fmt: skip
+    listing = capsys.readouterr().out
+    assert "16 cells, 14 finished" in listing and "eval-rgb-alldemos-s1" in listing and "eval-unilact" not in listing
+
+
+def summary(rows: list[tuple[str, str, float, float, float]], complete=True) -> dict:
+    comps = [{"a": a, "b": b, "budget": "10", "split": sp, "diff": d, "ci95": [lo, hi], "differs": not lo <= 0 <= hi}
+             for a, b, d, lo, hi in rows for sp in ["seen"]]  # fmt: skip
+    return {"comparisons": comps, "complete": complete, "cells_finished": 3, "cells_expected": 24}
+
+
+def test_the_verdict_claims_only_what_the_intervals_support():
+    cfg = load_config("cpu")
+    none = verdict(cfg, summary([("unilact", "rgb", 0.05, -0.01, 0.11), ("unilact", "none", -0.02, -0.08, 0.04),
+                                 ("rgb", "none", 0.09, 0.02, 0.16)]))  # fmt: skip
+    assert "shows no difference at this scale" in none and "above" not in none and "below" not in none
+    win = verdict(cfg, summary([("unilact", "rgb", 0.08, 0.02, 0.14), ("unilact", "none", 0.03, -0.03, 0.09)]))
+    assert "is above RGB-only latents (Moto-style) on seen tasks at 10 demos per task (+8.0 [+2.0, +14.0] points)" in win
+    assert "no difference at this scale in its other 1 comparisons" in win
+    loss = verdict(cfg, summary([("unilact", "none", -0.1, -0.15, -0.05)], complete=False))
+    assert loss.startswith("Partial results (3 of 24 cells)") and "below no latent pretraining" in loss
+    assert "nothing can be concluded" in verdict(cfg, {**summary([]), "complete": False})
+
+
+def test_study_list_on_the_command_line(tmp_path, capsys):
+    from unilact.cli import main
+
+    assert main(["study", "--preset", "cpu", "--out", str(tmp_path / "s"), "--list"]) == 0
+    out = capsys.readouterr().out
+    assert "24 cells, 0 finished" in out and "[60/60] report" in out and "pretrain-unilact-s2" in out
+    assert main(["study", "--preset", "cpu", "--out", str(tmp_path / "s"), "study.seed=1", "--list"]) == 2
+
+
+@pytest.mark.slow
+def test_smoke_study_runs_every_stage_for_real(tmp_path):
+    """The CI's `unilact study --preset smoke` (about 2.5 minutes on 2 cores)."""
+    cfg = load_config("smoke")
+    build_study(tmp_path, cfg, progress=False).run()
+    s = json.loads((tmp_path / "study.json").read_text())
+    assert s["complete"] and s["variants"]["unilact"]["budgets"]["1"]["seeds"][1]["demos_per_task"] == {"reach-v3": 1}
+    assert s["variants"]["none"]["budgets"]["all"]["seeds"][0]["demos_per_task"] == {"reach-v3": 2}
+    assert names(build_study(tmp_path, cfg, progress=False)) == ["report"]
+
+
+def test_runs_made_before_the_new_keys_still_resume(tmp_path):
+    """config.yaml of a run older than `study:` and `finetune.demos_per_task` is the same settings."""
+    import yaml
+
+    from unilact.config import StudyConfig, to_dict
+    from unilact.pipeline import Pipeline
+    from unilact.train.loop import prepare_run_dir
+
+    cfg = dataclasses.replace(load_config("smoke"), study=StudyConfig())  # what an old run now loads as
+    old = to_dict(cfg)
+    del old["study"], old["finetune"]["demos_per_task"]
+    (tmp_path / "config.yaml").write_text(yaml.safe_dump(old))
+    Pipeline(tmp_path, cfg).check_config()
+    prepare_run_dir(tmp_path, cfg, ("policy", "finetune", "data"))
+    with pytest.raises(ConfigError, match="different finetune settings"):
+        prepare_run_dir(tmp_path, load_config("smoke", ["finetune.demos_per_task=1"]), ("finetune",))
+    with pytest.raises(ConfigError, match="other settings"):
+        Pipeline(tmp_path, load_config("smoke", ["study.seeds=3"])).check_config()
