@@ -25,6 +25,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import torch
 
 from unilact.config import STUDY_VARIANTS, Config, to_dict
 from unilact.data.lerobot import write_json_atomic
@@ -159,6 +160,7 @@ def export_cell(p: Pipeline, run: Path, results: Path, cell: Cell, settings: dic
     record = {"cell": dataclasses.asdict(cell), "demos_per_task": meta.get("demos_per_task"),
               "train_episodes": len(meta.get("train_episodes", [])), "val_episodes": len(meta.get("val_episodes", [])),
               "seconds": {**mine, f"eval-{cell.name}": wall}, "git": _git_revision(), "finished": time.time(),
+              "torch_threads": torch.get_num_threads(),  # results are bit-identical only at the same count
               "settings": settings}  # fmt: skip
     write_json_atomic(tmp / "cell.json", record)
     shutil.rmtree(dest, ignore_errors=True)
