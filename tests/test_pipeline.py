@@ -1,12 +1,14 @@
 """The pipeline runner: stages skipped once done, an interrupted run resumes at the stage it was in."""
 
 import json
+import sys
+import time
 from pathlib import Path
 
 import pytest
 
 from unilact.config import load_config
-from unilact.errors import ConfigError
+from unilact.errors import ConfigError, UnilactError
 from unilact.pipeline import Pipeline, build_pipeline
 
 
@@ -40,6 +42,56 @@ def test_pipeline_refuses_a_directory_with_other_settings(tmp_path):
     make(tmp_path, []).run()
     with pytest.raises(ConfigError, match="other settings"):
         make(tmp_path, [], cfg=load_config("smoke", ["eval.episodes=3"])).run()
+
+
+def _write_after(path: Path, seconds: float) -> list[str]:
+    """A background stage's command: sleeps, then writes `path` (so its order is observable)."""
+    code = f"import time, pathlib; time.sleep({seconds}); pathlib.Path({str(path)!r}).write_text('x')"
+    return [sys.executable, "-c", code]
+
+
+def test_background_stage_runs_beside_the_next_and_finishes_before_a_waiting_one(tmp_path):
+    calls, flag = [], tmp_path / "bg.txt"
+    p = Pipeline(tmp_path / "run", load_config("smoke"), progress=False)
+    p.add("train", lambda: calls.append("train"))
+    p.add_background("eval", lambda: _write_after(flag, 1.0), then=lambda: calls.append(("then", flag.is_file())))
+    p.add("next", lambda: calls.append(("next", flag.is_file())))  # runs while eval still sleeps
+    p.add("report", lambda: calls.append(("report", flag.is_file())), wait=True)
+    p.run()
+    assert calls == ["train", ("next", False), ("then", True), ("report", True)]
+    status = json.loads((tmp_path / "run" / "pipeline.json").read_text())["stages"]
+    assert status["eval"]["state"] == "done" and status["eval"]["seconds"] >= 1.0
+    assert (tmp_path / "run" / ".done" / "eval.json").is_file()
+    p2 = Pipeline(tmp_path / "run", load_config("smoke"), progress=False)
+    p2.add_background("eval", lambda: pytest.fail("a finished background stage must be skipped"))
+    p2.run()
+
+
+def test_a_failed_background_stage_stops_the_run_with_its_log_and_no_marker(tmp_path):
+    calls = []
+    p = Pipeline(tmp_path, load_config("smoke"), progress=False)
+    p.add_background("eval", lambda: [sys.executable, "-c", "import sys; print('boom in eval'); sys.exit(3)"],
+                     then=lambda: calls.append("then"))  # fmt: skip
+    p.add("report", lambda: calls.append("report"), wait=True)
+    with pytest.raises(UnilactError, match=r"(?s)eval failed \(exit 3\).*boom in eval"):
+        p.run()
+    assert calls == [] and not (tmp_path / ".done" / "eval.json").exists()
+    assert json.loads((tmp_path / "pipeline.json").read_text())["stages"]["eval"]["state"] == "failed"
+
+
+def test_an_interrupted_run_stops_its_background_stage(tmp_path):
+    flag = tmp_path / "late.txt"
+    p = Pipeline(tmp_path / "run", load_config("smoke"), progress=False)
+    p.add_background("eval", lambda: _write_after(flag, 3.0))
+
+    def interrupt():
+        raise KeyboardInterrupt
+
+    p.add("train", interrupt)
+    with pytest.raises(KeyboardInterrupt):
+        p.run()
+    time.sleep(3.5)
+    assert not flag.exists() and not (tmp_path / "run" / ".done" / "eval.json").exists()
 
 
 def test_default_pipeline_has_every_stage_and_the_baselines(tmp_path):

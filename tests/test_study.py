@@ -191,7 +191,8 @@ def fake_stages(monkeypatch):
 def test_a_study_exports_each_cell_and_reports_partial_results_as_partial(tmp_path, fake_stages, capsys):
     from unilact.cli import main
 
-    cfg = load_config("smoke", ["study.episodes_per_task=20"])
+    # in-process evaluations: the fakes are monkeypatched here (the background path: the smoke study)
+    cfg = load_config("smoke", ["study.episodes_per_task=20", "study.background_eval=false"])
     results = tmp_path / "committed"
     build_study(tmp_path / "s", cfg, results=results, progress=False).run()
     cells = study_cells(cfg)
@@ -216,7 +217,8 @@ def test_a_study_exports_each_cell_and_reports_partial_results_as_partial(tmp_pa
     # a later session: two cells lost; the report from what is there says it is partial
     for name in ("rgb-alldemos-s1", "none-1demos-s0"):
         shutil.rmtree(results / "cells" / name)
-    assert main(["study", "--preset", "smoke", "study.episodes_per_task=20", "--out", str(tmp_path / "fresh"),
+    assert main(["study", "--preset", "smoke", "study.episodes_per_task=20", "study.background_eval=false", "--out",
+                 str(tmp_path / "fresh"),
                  "--results", str(results), "--report-only"]) == 0  # fmt: skip
     text = (results / "report.md").read_text()
     s = json.loads((results / "study.json").read_text())
@@ -226,7 +228,8 @@ def test_a_study_exports_each_cell_and_reports_partial_results_as_partial(tmp_pa
     assert "Partial results (14 of 16 cells), so provisional" in text
     assert "| RGB-only latents (Moto-style) | all (2) | 1 of 2 |" in text
     capsys.readouterr()
-    assert main(["study", "--preset", "smoke", "study.episodes_per_task=20", "--out", str(tmp_path / "fresh"),
+    assert main(["study", "--preset", "smoke", "study.episodes_per_task=20", "study.background_eval=false", "--out",
+                 str(tmp_path / "fresh"),
                  "--results", str(results), "--list"]) == 0  # fmt: skip
     listing = capsys.readouterr().out
     assert "16 cells, 14 finished" in listing and "eval-rgb-alldemos-s1" in listing and "eval-unilact" not in listing

@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import sys
 
 from unilact.errors import UnilactError
@@ -189,6 +190,10 @@ def cmd_study(args) -> int:
         path = write_study_report(Path(args.out), p.cfg, Path(args.results) if args.results else None)
         print(f"{path}: written from the finished cells")
         return 0
+    if p.cfg.study.background_eval and "OMP_NUM_THREADS" not in os.environ:
+        import torch  # leave a core to the evaluation that runs beside the training
+
+        torch.set_num_threads(max(1, (os.cpu_count() or 2) - 1))
     p.run()
     print(f"{args.out}: study done; report {args.out}/report.md" + (f" and {args.results}/report.md" if args.results else ""))
     return 0

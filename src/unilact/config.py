@@ -530,6 +530,9 @@ class StudyConfig:
             layout seeds (eval.pipeline_episodes of the study).
     Statistics:
         n_boot: bootstrap replicates of the paired intervals; boot_seed: their RNG seed.
+    Running:
+        background_eval: each evaluation runs as a subprocess (one torch thread) beside the next
+            cell's training, one at a time: on 2 cores the study takes about half the time.
     """
 
     pool_episodes_per_task: int = 100
@@ -540,6 +543,7 @@ class StudyConfig:
     episodes_per_task: int = 50
     n_boot: int = 10_000
     boot_seed: int = 0
+    background_eval: bool = True
 
     def __post_init__(self):
         bad = [v for v in self.variants if v not in STUDY_VARIANTS]

@@ -14,17 +14,37 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
+import os
+import signal
+import subprocess
+import threading
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 
 import yaml
 
 from unilact.config import Config, dump_yaml, to_dict, with_defaults
 from unilact.data.lerobot import write_json_atomic
-from unilact.errors import ConfigError, DatasetError
+from unilact.errors import ConfigError, DatasetError, UnilactError
 
 log = logging.getLogger(__name__)
+
+
+@dataclass
+class _Job:
+    """A background stage's running process."""
+
+    name: str
+    head: str
+    proc: subprocess.Popen
+    log: Path
+    t0: float
+
+
+def _raise_exit(signum, frame):
+    raise SystemExit(128 + signum)
 
 
 class Pipeline:
@@ -33,9 +53,23 @@ class Pipeline:
         self.status_path = self.out / "pipeline.json"
         self.status = json.loads(self.status_path.read_text()) if self.status_path.is_file() else {"stages": {}}
         self.stages: list[tuple[str, Callable[[], object]]] = []
+        self.background: dict[str, Callable[[], object] | None] = {}  # stage -> what runs once its process succeeded
+        self.barriers: set[str] = set()
+        self._job: _Job | None = None
 
-    def add(self, name: str, fn: Callable[[], object]) -> None:
+    def add(self, name: str, fn: Callable[[], object], wait: bool = False) -> None:
+        """A stage; `wait`: it starts only once every background stage before it has finished."""
         self.stages.append((name, fn))
+        if wait:
+            self.barriers.add(name)
+
+    def add_background(self, name: str, argv: Callable[[], list[str]], then: Callable[[], object] | None = None) -> None:
+        """A stage run as a subprocess (`argv()` prepares its inputs and gives its command line)
+        beside the stages after it, one at a time, each with one torch thread; `then()` runs in
+        this process when it has succeeded, before its marker is written. Its output goes to
+        `DIR/logs/<stage>.log`; a failure stops the run at the next stage boundary."""
+        self.stages.append((name, argv))
+        self.background[name] = then
 
     def check_config(self) -> None:
         """A directory holding a run with other settings is an error (a key added to the config
@@ -51,21 +85,66 @@ class Pipeline:
         self.check_config()
         self.out.mkdir(parents=True, exist_ok=True)
         write_text_atomic(self.out / "config.yaml", dump_yaml(self.cfg))
-        for i, (name, fn) in enumerate(self.stages, 1):
-            marker = self.out / ".done" / f"{name}.json"
-            head = f"[{i}/{len(self.stages)}] {name}"
-            if marker.is_file():
-                print(f"{head}: done earlier, skipped", flush=True)
-                continue
-            print(f"{head} ...", flush=True)
-            self._set(name, {"state": "running", "started": time.time()})
-            t0 = time.perf_counter()
-            fn()
-            seconds = round(time.perf_counter() - t0, 1)
-            write_json_atomic(marker, {"seconds": seconds, "finished": time.time()})
-            self._set(name, {"state": "done", "seconds": seconds})
-            print(f"{head}: done in {seconds / 60:.1f} min", flush=True)
+        main = threading.current_thread() is threading.main_thread()  # signal handlers live there only
+        previous = signal.signal(signal.SIGTERM, _raise_exit) if main else None  # `kill` ends a background stage too
+        try:
+            for i, (name, fn) in enumerate(self.stages, 1):
+                marker = self.out / ".done" / f"{name}.json"
+                head = f"[{i}/{len(self.stages)}] {name}"
+                self._reap(wait=name in self.background or name in self.barriers)
+                if marker.is_file():
+                    print(f"{head}: done earlier, skipped", flush=True)
+                    continue
+                if name in self.background:
+                    self._launch(name, head, fn)
+                    continue
+                print(f"{head} ...", flush=True)
+                self._set(name, {"state": "running", "started": time.time()})
+                t0 = time.perf_counter()
+                fn()
+                self._finish(name, head, round(time.perf_counter() - t0, 1))
+            self._reap(wait=True)
+        finally:
+            if self._job is not None:  # interrupted: stop the background stage; it reruns next time
+                self._job.proc.terminate()
+                self._job.proc.wait()
+                self._job = None
+            if main:
+                signal.signal(signal.SIGTERM, previous)
         return self.status
+
+    def _finish(self, name: str, head: str, seconds: float) -> None:
+        write_json_atomic(self.out / ".done" / f"{name}.json", {"seconds": seconds, "finished": time.time()})
+        self._set(name, {"state": "done", "seconds": seconds})
+        print(f"{head}: done in {seconds / 60:.1f} min", flush=True)
+
+    def _launch(self, name: str, head: str, argv: Callable[[], list[str]]) -> None:
+        log_path = self.out / "logs" / f"{name}.log"
+        log_path.parent.mkdir(parents=True, exist_ok=True)
+        cmd = argv()
+        env = {**os.environ, "OMP_NUM_THREADS": "1"}
+        with open(log_path, "w") as log_file:
+            proc = subprocess.Popen(cmd, stdout=log_file, stderr=subprocess.STDOUT, env=env)
+        self._job = _Job(name, head, proc, log_path, time.perf_counter())
+        self._set(name, {"state": "running", "started": time.time(), "background": True, "log": str(log_path)})
+        print(f"{head} ... (in the background, log {log_path})", flush=True)
+
+    def _reap(self, wait: bool) -> None:
+        """Finish the background stage if its process has ended (or wait for it, with `wait`)."""
+        job = self._job
+        if job is None or (not wait and job.proc.poll() is None):
+            return
+        rc = job.proc.wait()
+        self._job = None
+        if rc != 0:
+            self._set(job.name, {"state": "failed", "returncode": rc, "log": str(job.log)})
+            tail = job.log.read_text(errors="replace").strip().splitlines()[-5:]
+            raise UnilactError(f"background stage {job.name} failed (exit {rc}); its log {job.log} ends:\n  "
+                               + "\n  ".join(tail))  # fmt: skip
+        then = self.background[job.name]
+        if then is not None:
+            then()
+        self._finish(job.name, job.head, round(time.perf_counter() - job.t0, 1))
 
     def _set(self, name: str, value: dict) -> None:
         self.status["stages"][name] = value

@@ -20,6 +20,7 @@ import json
 import re
 import shutil
 import subprocess
+import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -27,7 +28,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from unilact.config import STUDY_VARIANTS, Config, to_dict
+from unilact.config import STUDY_VARIANTS, Config, dump_yaml, to_dict
 from unilact.data.lerobot import write_json_atomic
 from unilact.errors import ConfigError
 from unilact.pipeline import Pipeline, add_lam_stages, no_latent_cfg, with_lam_mode, with_policy_seed, write_text_atomic
@@ -225,13 +226,28 @@ def build_study(out: str | Path, cfg: Config, results: str | Path | None = None,
         p.add(f"finetune-{c.name}", lambda r=run, cc=cc, i=init: finetune(data, r / "finetune", cc, init=i,
                                                                           progress=progress))  # fmt: skip
 
-        def evaluate(c=c, r=run, cc=cc):
-            evaluate_stage(r / "finetune", r / "eval", cc, progress, episodes=cc.eval.comparison_episodes)
+        def export(c=c, r=run):
             export_cell(p, r, results, c, cell_settings(cfg, c))
 
-        p.add(f"eval-{c.name}", evaluate)
-    p.add("report", lambda: write_study_report(out, cfg, results))
+        if cfg.study.background_eval:  # beside the next cell's training, in its own process
+            p.add_background(f"eval-{c.name}", lambda r=run, cc=cc: eval_command(r, cc), then=export)
+        else:
+            def evaluate(r=run, cc=cc, export=export):
+                evaluate_stage(r / "finetune", r / "eval", cc, progress, episodes=cc.eval.comparison_episodes)
+                export()
+
+            p.add(f"eval-{c.name}", evaluate)
+    p.add("report", lambda: write_study_report(out, cfg, results), wait=True)
     return p
+
+
+def eval_command(run: Path, cfg: Config) -> list[str]:
+    """`unilact eval` of a cell's policy with the cell's own config (written to run/eval-config.yaml):
+    the same evaluation as in-process, as a subprocess."""
+    preset = run / "eval-config.yaml"
+    write_text_atomic(preset, dump_yaml(cfg))
+    return [sys.executable, "-m", "unilact.cli", "eval", "--policy", str(run / "finetune"), "--out", str(run / "eval"),
+            "--episodes", str(cfg.eval.comparison_episodes), "--preset", str(preset), "--quiet"]  # fmt: skip
 
 
 # ---------------------------------------------------------------- statistics -> study.json
