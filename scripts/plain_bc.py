@@ -123,8 +123,9 @@ def main() -> None:
     else:
         dataset = args.dataset
         cache_dir = default_cache_dir(dataset).with_name(f"{default_cache_dir(dataset).name}-bc{args.resolution}")
-        cache = build_cache(dataset, cache_dir, DataConfig(resolution=args.resolution))
-        train_eps, _ = split_episodes(cache, 0.15, seed=0, roles=("demo",))
+        data_cfg = DataConfig(resolution=args.resolution)
+        cache = build_cache(dataset, cache_dir, data_cfg)
+        train_eps, _ = split_episodes(cache, data_cfg.holdout, seed=data_cfg.split_seed, roles=("demo",))
     if args.tasks:
         keep = set(resolve_tasks(args.tasks))
         train_eps = [i for i in train_eps if cache.episodes[i]["task_name"] in keep]

@@ -173,12 +173,12 @@ def cmd_ablate(args) -> int:
 def cmd_study(args) -> int:
     from pathlib import Path
 
-    from unilact.study import build_study, write_study_report
+    from unilact.study import build_study, study_cells, write_study_report
 
     cfg = _load(args, {})
     p = build_study(args.out, cfg, results=args.results, progress=not args.quiet)
     if args.list:
-        cells = len(p.cfg.study.variants) * len(p.cfg.study.budgets) * p.cfg.study.seeds
+        cells = len(study_cells(p.cfg))
         todo = sum(name.startswith("eval-") for name, _ in p.stages)
         print(f"{args.out}: {cells} cells, {cells - todo} finished in {args.results or args.out}; "
               f"{len(p.stages)} stages scheduled:")  # fmt: skip

@@ -89,10 +89,9 @@ class Pipeline:
         previous = signal.signal(signal.SIGTERM, _raise_exit) if main else None  # `kill` ends a background stage too
         try:
             for i, (name, fn) in enumerate(self.stages, 1):
-                marker = self.out / ".done" / f"{name}.json"
                 head = f"[{i}/{len(self.stages)}] {name}"
                 self._reap(wait=name in self.background or name in self.barriers)
-                if marker.is_file():
+                if self.done(name):
                     print(f"{head}: done earlier, skipped", flush=True)
                     continue
                 if name in self.background:

@@ -371,12 +371,13 @@ def _sigma_row(groups: list[list[float]], sigma_eval: float | None, seeds: int) 
 
 
 def _protocol(cfg: Config) -> dict:
+    from unilact.data.windows import held_out_count
     from unilact.sim.metaworld import resolve_tasks
 
     tasks = resolve_tasks(cfg.collect.tasks)
     seen = [t for t in tasks if t in resolve_tasks(cfg.collect.seen_tasks)]
     demos = round(cfg.collect.demo_fraction * cfg.collect.episodes_per_task)
-    held = min(demos - 1, max(1, round(cfg.data.holdout * demos))) if cfg.data.holdout > 0 and demos > 1 else 0
+    held = held_out_count(demos, cfg.data.holdout)
     return {"tasks": tasks, "seen_tasks": seen, "unseen_tasks": [t for t in tasks if t not in seen],
             "pool_episodes_per_task": cfg.collect.episodes_per_task, "demos_per_seen_task": demos,
             "held_out_demos_per_seen_task": held, "training_demos_per_seen_task": demos - held,

@@ -31,6 +31,11 @@ def select_episodes(cache: FrameCache, roles=ROLES_ALL, episodes=None) -> list[i
     return [i for i, e in enumerate(cache.episodes) if e["role"] in roles and i in keep]
 
 
+def held_out_count(n: int, holdout: float) -> int:
+    """Episodes of one (task, role) group of `n` that `split_episodes` holds out."""
+    return min(n - 1, max(1, round(holdout * n))) if holdout > 0 and n > 1 else 0
+
+
 def split_episodes(cache: FrameCache, holdout: float, seed: int = 0, roles=ROLES_ALL) -> tuple[list[int], list[int]]:
     """-> (train, held-out) indices of the episodes with a role in `roles`, from the one split of
     the dataset that every stage uses (`data.holdout`, `data.split_seed`): per task and role,
@@ -46,7 +51,7 @@ def split_episodes(cache: FrameCache, holdout: float, seed: int = 0, roles=ROLES
             continue
         rng = np.random.default_rng([seed, zlib.crc32(task.encode()), zlib.crc32(role.encode())])
         ids = [int(i) for i in rng.permutation(ids)]
-        k = min(len(ids) - 1, max(1, round(holdout * len(ids)))) if holdout > 0 and len(ids) > 1 else 0
+        k = held_out_count(len(ids), holdout)
         held += ids[:k]
         train += ids[k:]
     return sorted(train), sorted(held)

@@ -147,9 +147,7 @@ def policy_data(cache: FrameCache, cfg: Config, section: str, roles, labels: lis
     over the dataset's one split (`data.holdout`); with `features` (precomputed frozen-encoder
     rows) the training windows carry them, unshifted; `require_labels=False` keeps the frames
     without latent labels (stage 3: every variant gets action supervision on the same frames)."""
-    tcfg = getattr(cfg, section)
-    if section != "finetune":
-        tcfg.refuse_demo_budget(section)
+    tcfg = getattr(cfg, section)  # a demo budget outside stage 3 is refused by pretrain() itself
     train_eps, val_eps = split_episodes(cache, cfg.data.holdout, seed=cfg.data.split_seed, roles=roles)
     train_eps = cap_demos(cache, train_eps, tcfg.demos_per_task, seed=cfg.data.split_seed)  # held-out: unchanged
     if not train_eps:
