@@ -13,7 +13,16 @@ from test_paired import result
 from unilact.config import load_config
 from unilact.data.windows import cap_demos, demos_per_task, split_episodes
 from unilact.errors import ConfigError
-from unilact.study import Cell, build_study, cell_config, cell_settings, study_cells, study_config, verdict
+from unilact.study import (
+    Cell,
+    build_study,
+    busy_wall_seconds,
+    cell_config,
+    cell_settings,
+    study_cells,
+    study_config,
+    verdict,
+)
 
 # ---------------------------------------------------------------- demo budgets (finetune.demos_per_task)
 
@@ -202,7 +211,10 @@ def test_a_study_exports_each_cell_and_reports_partial_results_as_partial(tmp_pa
                                                                                               Cell("none", 1, 1))  # fmt: skip
     assert ("finetune", "none-1demos-s1", 40, False) in fake_stages  # none: pretrain + finetune steps, from scratch
     assert not list(results.glob("cells/*/*.safetensors")) and (results / "stages.json").is_file()
+    times = json.loads((results / "stages.json").read_text())
+    assert set(times["finetune-none-1demos-s1"]) == {"seconds", "finished"} and "eval-none-1demos-s1" in times
     s = json.loads((results / "study.json").read_text())
+    assert 0 < s["busy_wall_seconds"] <= sum(s["stage_seconds"].values()) + 1e-6
     assert s["complete"] and set(s["variants"]) == {"unilact", "rgb", "none", "none-ft"}
     row = s["variants"]["unilact"]["budgets"]["1"]["seeds"][0]
     assert set(row) >= {"seed", "seen", "unseen", "overall", "episodes_per_task"} and row["episodes_per_task"] == 20
@@ -292,3 +304,13 @@ def test_runs_made_before_the_new_keys_still_resume(tmp_path):
         prepare_run_dir(tmp_path, load_config("smoke", ["finetune.demos_per_task=1"]), ("finetune",))
     with pytest.raises(ConfigError, match="other settings"):
         Pipeline(tmp_path, load_config("smoke", ["study.seeds=3"])).check_config()
+
+
+def test_the_clock_time_counts_overlapping_stages_once_and_not_the_gaps_between_sessions():
+    def t(start, end):
+        return {"seconds": end - start, "finished": end}
+
+    # a training 0-10 with an evaluation 5-20 beside it, then a later session 100-130; an old record
+    times = {"finetune-a": t(0, 10), "eval-a": t(5, 20), "finetune-b": t(100, 130), "old": {"seconds": 7, "finished": None}}
+    assert busy_wall_seconds(times) == 20 + 30
+    assert busy_wall_seconds({"old": {"seconds": 7, "finished": None}}) is None

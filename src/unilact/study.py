@@ -158,9 +158,10 @@ def export_cell(p: Pipeline, run: Path, results: Path, cell: Cell, settings: dic
     wall = json.loads((run / "eval" / "eval.json").read_text()).get("wall_s")
     seconds = {k: v.get("seconds") for k, v in p.status["stages"].items() if v.get("state") == "done"}
     mine = {k: seconds.get(k) for k in (f"pretrain-{cell.variant}-s{cell.seed}", f"finetune-{cell.name}")}
+    finished = time.time()
     record = {"cell": dataclasses.asdict(cell), "demos_per_task": meta.get("demos_per_task"),
               "train_episodes": len(meta.get("train_episodes", [])), "val_episodes": len(meta.get("val_episodes", [])),
-              "seconds": {**mine, f"eval-{cell.name}": wall}, "git": _git_revision(), "finished": time.time(),
+              "seconds": {**mine, f"eval-{cell.name}": wall}, "git": _git_revision(), "finished": finished,
               "torch_threads": torch.get_num_threads(),  # results are bit-identical only at the same count
               "settings": settings}  # fmt: skip
     write_json_atomic(tmp / "cell.json", record)
@@ -168,17 +169,45 @@ def export_cell(p: Pipeline, run: Path, results: Path, cell: Cell, settings: dic
     tmp.replace(dest)
     if not (p.out / "results-folder.json").is_file():
         write_json_atomic(p.out / "results-folder.json", {"results": str(results.resolve())})
-    _merge_stage_seconds(results, {**seconds, f"eval-{cell.name}": wall})
+    eval_time = {f"eval-{cell.name}": {"seconds": wall, "finished": finished}}
+    _merge_stage_times(results, {**_done_times(p.out), **eval_time})
     return dest
 
 
-def _merge_stage_seconds(results: Path, seconds: dict) -> dict:
-    """results/stages.json: {stage: seconds of its last run}, kept across sessions."""
+def _done_times(out: Path) -> dict:
+    """{stage: {"seconds", "finished"}} of the stages finished in `out` (its .done markers)."""
+    times = {}
+    for marker in sorted((out / ".done").glob("*.json")):
+        rec = json.loads(marker.read_text())
+        if marker.stem != "report" and rec.get("seconds") is not None:
+            times[marker.stem] = {"seconds": rec["seconds"], "finished": rec.get("finished")}
+    return times
+
+
+def _merge_stage_times(results: Path, times: dict) -> dict:
+    """results/stages.json: {stage: {"seconds", "finished"}} of its last run, kept across sessions
+    (a bare number, from before `finished` was recorded, reads as seconds only)."""
     path = results / "stages.json"
     merged = json.loads(path.read_text()) if path.is_file() else {}
-    merged.update({k: v for k, v in seconds.items() if v is not None})
+    merged = {k: v if isinstance(v, dict) else {"seconds": v, "finished": None} for k, v in merged.items()}
+    merged.update({k: v for k, v in times.items() if v.get("seconds") is not None})
     write_json_atomic(path, merged)
     return merged
+
+
+def busy_wall_seconds(times: dict) -> float | None:
+    """Seconds during which at least one stage ran: the union of the stages' [finished − seconds,
+    finished] intervals (background evaluations overlap trainings; gaps between sessions do not
+    count). None when no stage recorded when it finished."""
+    spans = sorted((v["finished"] - v["seconds"], v["finished"]) for v in times.values() if v.get("finished"))
+    if not spans:
+        return None
+    total, (lo, hi) = 0.0, spans[0]
+    for a, b in spans[1:]:
+        if a > hi:
+            total, lo = total + hi - lo, a
+        hi = max(hi, b)
+    return total + hi - lo
 
 
 def _git_revision() -> str | None:
@@ -396,7 +425,9 @@ def write_study_report(out: Path, cfg: Config, results: Path | None = None) -> P
     results = Path(results) if results else out
     found = finished_cells(results, cfg, study_cells(cfg))
     summary = summarize_study(cfg, found)
-    summary["stage_seconds"] = stage_seconds(out, results)
+    times = stage_times(out, results)
+    summary["stage_seconds"] = {k: v["seconds"] for k, v in times.items()}
+    summary["busy_wall_seconds"] = busy_wall_seconds(times)
     text = study_markdown(cfg, summary)
     for folder in dict.fromkeys([out, results]):
         folder.mkdir(parents=True, exist_ok=True)
@@ -407,13 +438,11 @@ def write_study_report(out: Path, cfg: Config, results: Path | None = None) -> P
     return out / "report.md"
 
 
-def stage_seconds(out: Path, results: Path) -> dict:
-    """{stage: seconds}: results/stages.json (earlier sessions) updated with out/pipeline.json's
-    finished stages (this one)."""
-    status = out / "pipeline.json"
-    done = json.loads(status.read_text())["stages"] if status.is_file() else {}
-    now = {k: v["seconds"] for k, v in done.items() if v.get("state") == "done" and k != "report"}
-    return _merge_stage_seconds(results, now) if now or (results / "stages.json").is_file() else {}
+def stage_times(out: Path, results: Path) -> dict:
+    """{stage: {"seconds", "finished"}}: results/stages.json (earlier sessions) updated with the
+    stages finished in `out` (this one)."""
+    now = _done_times(out)
+    return _merge_stage_times(results, now) if now or (results / "stages.json").is_file() else {}
 
 
 def _pct(x: float | None) -> str:
@@ -599,21 +628,28 @@ def _cost_lines(cfg: Config, s: dict) -> list[str]:
     kinds: dict[str, list[float]] = {}
     for name, sec in seconds.items():
         kinds.setdefault(stage_kind(name), []).append(sec)
-    total = sum(seconds.values())
+    total, busy = sum(seconds.values()), s.get("busy_wall_seconds")
+    clock = (f" On the clock the study has taken **{_duration(busy)}** so far (the time during which at least one "
+             "stage ran: evaluations in the background overlap the next cell's training, and the gaps between "
+             "sessions do not count)." if busy else "")  # fmt: skip
     lines = ["## What it cost", "",
-             f"Wall time of the stages on this machine: **{_duration(total)}** for the "
-             f"{len(seconds)} stages recorded (`pipeline.json`; across sessions `stages.json` keeps each stage's last "
-             "run, so a stage re-run in a later session, e.g. the LAMs needed again by unfinished cells, counts once).",
+             f"Wall time of the stages on this machine: **{_duration(total)}** summed over the "
+             f"{len(seconds)} stages recorded (across sessions `stages.json` keeps each stage's last run, so a stage "
+             f"re-run in a later session, e.g. the LAMs needed again by unfinished cells, counts once).{clock}",
              "", "| stage | runs | min per run | min in all |", "|---|---|---|---|"]  # fmt: skip
     for kind, secs in kinds.items():
         lines.append(f"| {kind} | {len(secs)} | {np.mean(secs) / 60:.1f} | {sum(secs) / 60:.1f} |")
     lines.append("")
     if s["missing"] and "eval" in kinds:
         mean = {k: float(np.mean(v)) for k, v in kinds.items()}
-        left = sum(mean.get(f"finetune {m['variant']}", 0.0) + mean["eval"] for m in s["missing"])
+        train = [mean.get(f"finetune {m['variant']}", 0.0) for m in s["missing"]]
+        if cfg.study.background_eval:  # each evaluation overlaps the next cell's fine-tuning
+            left, how = sum(max(t, mean["eval"]) for t in train), "with the evaluations in the background"
+        else:
+            left, how = sum(train) + mean["eval"] * len(train), "one stage at a time"
         lines += [f"At these means the {len(s['missing'])} missing cells need about {_duration(left)} more of "
-                  "fine-tuning and evaluation (a new session also redoes the collection, LAMs, labels and "
-                  "pretraining that they need).", ""]  # fmt: skip
+                  f"fine-tuning and evaluation, {how} (plus the pretraining they need; a new checkout also redoes "
+                  "the collection, LAMs and labels).", ""]  # fmt: skip
     return lines
 
 
