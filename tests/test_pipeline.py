@@ -67,6 +67,20 @@ def test_background_stage_runs_beside_the_next_and_finishes_before_a_waiting_one
     p2.run()
 
 
+def test_a_background_stage_records_its_own_time_not_the_longer_stage_beside_it(tmp_path):
+    seen = {}
+    p = Pipeline(tmp_path, load_config("smoke"), progress=False)
+    p.add_background("eval", lambda: _write_after(tmp_path / "x", 0.2),
+                     then=lambda: seen.update(p.status["stages"]["eval"]))  # fmt: skip
+    p.add("train", lambda: time.sleep(2.5))  # the run looks at the evaluation again only after this
+    p.add("report", lambda: None, wait=True)
+    p.run()
+    marker = json.loads((tmp_path / ".done" / "eval.json").read_text())
+    assert marker["seconds"] < 2.0 and seen["seconds"] == marker["seconds"]  # `then` already sees it
+    train_end = json.loads((tmp_path / ".done" / "train.json").read_text())["finished"]
+    assert marker["finished"] < train_end - 1.0  # when the process ended, not when it was reaped
+
+
 def test_a_failed_background_stage_stops_the_run_with_its_log_and_no_marker(tmp_path):
     calls = []
     p = Pipeline(tmp_path, load_config("smoke"), progress=False)

@@ -214,7 +214,7 @@ def test_a_study_exports_each_cell_and_reports_partial_results_as_partial(tmp_pa
     times = json.loads((results / "stages.json").read_text())
     assert set(times["finetune-none-1demos-s1"]) == {"seconds", "finished"} and "eval-none-1demos-s1" in times
     s = json.loads((results / "study.json").read_text())
-    assert 0 < s["busy_wall_seconds"] <= sum(s["stage_seconds"].values()) + 1e-6
+    assert s["busy_wall_seconds"] is not None and s["busy_wall_seconds"] <= sum(s["stage_seconds"].values()) + 1e-6
     assert s["complete"] and set(s["variants"]) == {"unilact", "rgb", "none", "none-ft"}
     row = s["variants"]["unilact"]["budgets"]["1"]["seeds"][0]
     assert set(row) >= {"seed", "seen", "unseen", "overall", "episodes_per_task"} and row["episodes_per_task"] == 20

@@ -41,6 +41,13 @@ class _Job:
     proc: subprocess.Popen
     log: Path
     t0: float
+    ended: float | None = None  # perf_counter and wall clock when the process exited, set by a watcher
+    ended_wall: float | None = None  # thread: the stage's time is its own, not until the run next looks
+    watcher: threading.Thread | None = None
+
+    def watch(self) -> None:
+        self.proc.wait()
+        self.ended, self.ended_wall = time.perf_counter(), time.time()
 
 
 def _raise_exit(signum, frame):
@@ -112,8 +119,9 @@ class Pipeline:
                 signal.signal(signal.SIGTERM, previous)
         return self.status
 
-    def _finish(self, name: str, head: str, seconds: float) -> None:
-        write_json_atomic(self.out / ".done" / f"{name}.json", {"seconds": seconds, "finished": time.time()})
+    def _finish(self, name: str, head: str, seconds: float, finished: float | None = None) -> None:
+        finished = time.time() if finished is None else finished
+        write_json_atomic(self.out / ".done" / f"{name}.json", {"seconds": seconds, "finished": finished})
         self._set(name, {"state": "done", "seconds": seconds})
         print(f"{head}: done in {seconds / 60:.1f} min", flush=True)
 
@@ -125,6 +133,8 @@ class Pipeline:
         with open(log_path, "w") as log_file:
             proc = subprocess.Popen(cmd, stdout=log_file, stderr=subprocess.STDOUT, env=env)
         self._job = _Job(name, head, proc, log_path, time.perf_counter())
+        self._job.watcher = threading.Thread(target=self._job.watch, daemon=True)
+        self._job.watcher.start()
         self._set(name, {"state": "running", "started": time.time(), "background": True, "log": str(log_path)})
         print(f"{head} ... (in the background, log {log_path})", flush=True)
 
@@ -134,16 +144,20 @@ class Pipeline:
         if job is None or (not wait and job.proc.poll() is None):
             return
         rc = job.proc.wait()
+        job.watcher.join()
         self._job = None
         if rc != 0:
             self._set(job.name, {"state": "failed", "returncode": rc, "log": str(job.log)})
             tail = job.log.read_text(errors="replace").strip().splitlines()[-5:]
             raise UnilactError(f"background stage {job.name} failed (exit {rc}); its log {job.log} ends:\n  "
                                + "\n  ".join(tail))  # fmt: skip
+        seconds = round(job.ended - job.t0, 1)
+        # `then` (e.g. the study's export of a cell) sees the stage's own time before it is marked done
+        self._set(job.name, {"state": "finishing", "seconds": seconds, "finished": job.ended_wall})
         then = self.background[job.name]
         if then is not None:
             then()
-        self._finish(job.name, job.head, round(time.perf_counter() - job.t0, 1))
+        self._finish(job.name, job.head, seconds, job.ended_wall)
 
     def _set(self, name: str, value: dict) -> None:
         self.status["stages"][name] = value

@@ -169,7 +169,10 @@ def export_cell(p: Pipeline, run: Path, results: Path, cell: Cell, settings: dic
     tmp.replace(dest)
     if not (p.out / "results-folder.json").is_file():
         write_json_atomic(p.out / "results-folder.json", {"results": str(results.resolve())})
-    eval_time = {f"eval-{cell.name}": {"seconds": wall, "finished": finished}}
+    # a background evaluation's own process time (the pipeline sets it before calling this); in-process: its rollouts
+    mine_eval = p.status["stages"].get(f"eval-{cell.name}", {})
+    eval_time = {f"eval-{cell.name}": {k: mine_eval.get(k) for k in ("seconds", "finished")}
+                 if mine_eval.get("finished") else {"seconds": wall, "finished": finished}}  # fmt: skip
     _merge_stage_times(results, {**_done_times(p.out), **eval_time})
     return dest
 
