@@ -247,9 +247,9 @@ def test_a_study_exports_each_cell_and_reports_partial_results_as_partial(tmp_pa
     assert "16 cells, 14 finished" in listing and "eval-rgb-alldemos-s1" in listing and "eval-unilact" not in listing
 
 
-def summary(rows: list[tuple[str, str, float, float, float]], complete=True) -> dict:
-    comps = [{"a": a, "b": b, "budget": "10", "split": sp, "diff": d, "ci95": [lo, hi], "differs": not lo <= 0 <= hi}
-             for a, b, d, lo, hi in rows for sp in ["seen"]]  # fmt: skip
+def summary(rows: list[tuple[str, str, float, float, float]], complete=True, seeds=3) -> dict:
+    comps = [{"a": a, "b": b, "budget": "10", "split": sp, "diff": d, "ci95": [lo, hi], "differs": not lo <= 0 <= hi,
+              "seeds_a": seeds, "seeds_b": seeds} for a, b, d, lo, hi in rows for sp in ["seen"]]  # fmt: skip
     return {"comparisons": comps, "complete": complete, "cells_finished": 3, "cells_expected": 24}
 
 
@@ -264,6 +264,9 @@ def test_the_verdict_claims_only_what_the_intervals_support():
     loss = verdict(cfg, summary([("unilact", "none", -0.1, -0.15, -0.05)], complete=False))
     assert loss.startswith("Partial results (3 of 24 cells)") and "below no latent pretraining" in loss
     assert "nothing can be concluded" in verdict(cfg, {**summary([]), "complete": False})
+    assert "(3 policy seeds per side × 50 episodes per task)" in win and "evaluation noise only" not in win
+    one = verdict(cfg, summary([("unilact", "rgb", 0.08, 0.02, 0.14)], complete=False, seeds=1))
+    assert "1 policy seed per side" in one and "covers evaluation noise only" in one  # not a seed-level claim
 
 
 def test_study_list_on_the_command_line(tmp_path, capsys):

@@ -484,7 +484,12 @@ def verdict(cfg: Config, summary: dict) -> str:
     """One sentence from the paired intervals alone: a difference whose interval contains 0 is
     no difference; a partial study says so first."""
     rows = [r for r in summary["comparisons"] if r["diff"] is not None]
-    scale = f"{cfg.study.seeds} policy seeds × {cfg.study.episodes_per_task} episodes per task"
+    seeds = sorted({n for r in rows for n in (r["seeds_a"], r["seeds_b"])})
+    scale = (f"{_span(seeds) if seeds else cfg.study.seeds} policy seed{'' if seeds == [1] else 's'} per side × "
+             f"{cfg.study.episodes_per_task} episodes per task")  # fmt: skip
+    if seeds and seeds[0] == 1:  # a seed-level bootstrap of one seed has no training-seed spread to resample
+        scale += ("; where a side has one seed its interval covers evaluation noise only, not the spread "
+                  "between training seeds")  # fmt: skip
     lead = "" if summary["complete"] else (f"Partial results ({summary['cells_finished']} of "
                                             f"{summary['cells_expected']} cells), so provisional: ")  # fmt: skip
     if not rows:
@@ -511,6 +516,10 @@ def verdict(cfg: Config, summary: dict) -> str:
     rest = len(mine) - len(better) - len(worse)
     tail = f", and shows no difference at this scale in its other {rest} comparisons (intervals contain 0)" if rest else ""
     return f"{lead}{who} is {', and '.join(parts)}{tail} ({scale})."
+
+
+def _span(ns: list[int]) -> str:
+    return str(ns[0]) if ns[0] == ns[-1] else f"{ns[0]}–{ns[-1]}"
 
 
 def _demos(budget: str) -> str:
@@ -582,6 +591,9 @@ def _comparison_lines(cfg: Config, s: dict) -> list[str]:
              "within each task, the same indices for both variants (every policy ran the same layout seeds). "
              "An interval that contains 0 is no difference.", "",
              "| a − b | demos per task | seen | unseen |", "|---|---|---|---|"]  # fmt: skip
+    if any(min(r["seeds_a"], r["seeds_b"]) == 1 for r in s["comparisons"] if r["diff"] is not None):
+        lines[4:4] = ["Where a side has finished only one seed, there is no seed spread to resample: that interval "
+                      "covers evaluation noise only and says nothing yet about another training seed.", ""]  # fmt: skip
     rows = {(r["a"], r["b"], r["budget"], r["split"]): r for r in s["comparisons"]}
     for a, b in _pairs(cfg):
         for budget in (str(x) for x in cfg.study.budgets):
