@@ -156,8 +156,8 @@ def export_cell(p: Pipeline, run: Path, results: Path, cell: Cell, settings: dic
     shutil.copy2(run / "finetune" / "config.json", tmp / "finetune-meta.json")
     meta = json.loads((run / "finetune" / "config.json").read_text())
     wall = json.loads((run / "eval" / "eval.json").read_text()).get("wall_s")
-    seconds = {k: v.get("seconds") for k, v in p.status["stages"].items() if v.get("state") == "done"}
-    mine = {k: seconds.get(k) for k in (f"pretrain-{cell.variant}-s{cell.seed}", f"finetune-{cell.name}")}
+    done = _done_times(p.out)
+    mine = {k: done.get(k, {}).get("seconds") for k in (f"pretrain-{cell.variant}-s{cell.seed}", f"finetune-{cell.name}")}
     finished = time.time()
     record = {"cell": dataclasses.asdict(cell), "demos_per_task": meta.get("demos_per_task"),
               "train_episodes": len(meta.get("train_episodes", [])), "val_episodes": len(meta.get("val_episodes", [])),
@@ -173,7 +173,7 @@ def export_cell(p: Pipeline, run: Path, results: Path, cell: Cell, settings: dic
     mine_eval = p.status["stages"].get(f"eval-{cell.name}", {})
     eval_time = {f"eval-{cell.name}": {k: mine_eval.get(k) for k in ("seconds", "finished")}
                  if mine_eval.get("finished") else {"seconds": wall, "finished": finished}}  # fmt: skip
-    _merge_stage_times(results, {**_done_times(p.out), **eval_time})
+    _merge_stage_times(results, {**done, **eval_time})
     return dest
 
 
@@ -487,7 +487,7 @@ def verdict(cfg: Config, summary: dict) -> str:
     seeds = sorted({n for r in rows for n in (r["seeds_a"], r["seeds_b"])})
     scale = (f"{_span(seeds) if seeds else cfg.study.seeds} policy seed{'' if seeds == [1] else 's'} per side × "
              f"{cfg.study.episodes_per_task} episodes per task")  # fmt: skip
-    if seeds and seeds[0] == 1:  # a seed-level bootstrap of one seed has no training-seed spread to resample
+    if _one_seed_side(rows):
         scale += ("; where a side has one seed its interval covers evaluation noise only, not the spread "
                   "between training seeds")  # fmt: skip
     lead = "" if summary["complete"] else (f"Partial results ({summary['cells_finished']} of "
@@ -516,6 +516,12 @@ def verdict(cfg: Config, summary: dict) -> str:
     rest = len(mine) - len(better) - len(worse)
     tail = f", and shows no difference at this scale in its other {rest} comparisons (intervals contain 0)" if rest else ""
     return f"{lead}{who} is {', and '.join(parts)}{tail} ({scale})."
+
+
+def _one_seed_side(comparisons: list[dict]) -> bool:
+    """Whether a finished comparison has one seed on a side: its seed-level bootstrap has no
+    training-seed spread to resample, so its interval covers evaluation noise only."""
+    return any(min(r["seeds_a"], r["seeds_b"]) == 1 for r in comparisons if r["diff"] is not None)
 
 
 def _span(ns: list[int]) -> str:
@@ -591,7 +597,7 @@ def _comparison_lines(cfg: Config, s: dict) -> list[str]:
              "within each task, the same indices for both variants (every policy ran the same layout seeds). "
              "An interval that contains 0 is no difference.", "",
              "| a − b | demos per task | seen | unseen |", "|---|---|---|---|"]  # fmt: skip
-    if any(min(r["seeds_a"], r["seeds_b"]) == 1 for r in s["comparisons"] if r["diff"] is not None):
+    if _one_seed_side(s["comparisons"]):
         lines[4:4] = ["Where a side has finished only one seed, there is no seed spread to resample: that interval "
                       "covers evaluation noise only and says nothing yet about another training seed.", ""]  # fmt: skip
     rows = {(r["a"], r["b"], r["budget"], r["split"]): r for r in s["comparisons"]}
