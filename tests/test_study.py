@@ -269,6 +269,19 @@ def test_the_verdict_claims_only_what_the_intervals_support():
     assert "1 policy seed per side" in one and "covers evaluation noise only" in one  # not a seed-level claim
 
 
+def test_the_verdict_names_a_difference_once_when_it_holds_against_every_other_variant():
+    cfg = load_config("cpu")
+    rows = summary([("unilact", b, 0.067, 0.027, 0.113) for b in ["rgb", "none", "none-ft"]])["comparisons"]
+    unseen = summary([("unilact", "rgb", 0.1, 0.06, 0.14), ("unilact", "none", 0.2, 0.16, 0.24)])["comparisons"]
+    rows += [{**r, "split": "unseen"} for r in unseen] + [{**r, "budget": "all", "diff": 0.1} for r in rows]
+    text = verdict(cfg, {**summary([]), "comparisons": rows})
+    assert "above each of the other 3 variants on seen tasks at 10 demos per task (+6.7 [+2.7, +11.3] points against each)" in text
+    assert text.count("+6.7") == 1  # not once per other variant
+    assert "(+6.7 [+2.7, +11.3] points against each) and at all demos per task (+10.0 [+2.7, +11.3] points against each)" in text
+    assert ("on unseen tasks at 10 demos per task (+10.0 [+6.0, +14.0] points against RGB-only latents (Moto-style); "
+            "+20.0 [+16.0, +24.0] points against no latent pretraining (4,000 steps))") in text  # fmt: skip
+
+
 def test_study_list_on_the_command_line(tmp_path, capsys):
     from unilact.cli import main
 

@@ -499,13 +499,28 @@ def verdict(cfg: Config, summary: dict) -> str:
     who = variant_label(cfg, subject) if subject else "no variant"
     against = _and(list(dict.fromkeys(variant_label(cfg, r["b"]) for r in mine)))
 
+    others = {r["b"] for r in mine}
+
     def clause(direction: str, picked: list[dict]) -> str:
-        by_b: dict[str, list[dict]] = {}
+        # one item per (split, budget): "each of the other 3 variants" when it holds against all of them
+        by_case: dict[tuple, list[dict]] = {}
         for r in picked:
-            by_b.setdefault(r["b"], []).append(r)
-        return f"{direction} " + "; ".join(
-            f"{variant_label(cfg, b)} on " + _and([f"{r['split']} tasks at {_demos(r['budget'])} ({_difference(r)} points)"
-                                                 for r in rs]) for b, rs in by_b.items())  # fmt: skip
+            by_case.setdefault((r["split"], r["budget"]), []).append(r)
+        items = []
+        for (split, budget), rs in by_case.items():
+            whom = (f"each of the other {len(others)} variants" if len(rs) > 1 and {r["b"] for r in rs} == others
+                    else _and([variant_label(cfg, r["b"]) for r in rs]))  # fmt: skip
+            diffs = list(dict.fromkeys(_difference(r) for r in rs))
+            if len(diffs) == 1:
+                amount = f"{diffs[0]} points" + (" against each" if len(rs) > 1 else "")
+            else:
+                amount = "; ".join(f"{_difference(r)} points against {variant_label(cfg, r['b'])}" for r in rs)
+            items.append((whom, split, f"{_demos(budget)} ({amount})"))
+        merged: dict[tuple, list[str]] = {}  # the same variants on the same split: one item, its budgets joined
+        for whom, split, at in items:
+            merged.setdefault((whom, split), []).append(at)
+        return f"{direction} " + "; ".join(f"{whom} on {split} tasks at " + " and at ".join(ats)
+                                           for (whom, split), ats in merged.items())  # fmt: skip
 
     better = [r for r in mine if r["differs"] and r["diff"] > 0]
     worse = [r for r in mine if r["differs"] and r["diff"] < 0]
