@@ -112,6 +112,7 @@ def main() -> None:
                          "(L1 on arm deltas normalised by the demos' mean / std + 0.1 x BCE on the gripper)")
     ap.add_argument("--keypoints", type=int, default=32)
     ap.add_argument("--channels", default="32,64,64,128", help="conv channels, strides 2, 1, 2, 1")
+    ap.add_argument("--hidden", type=int, default=512, help="width of the MLP's two hidden layers")
     args = ap.parse_args()
     torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "1")))
     torch.manual_seed(args.seed)
@@ -134,7 +135,8 @@ def main() -> None:
     task_of = {cache.episodes[i]["instruction"]: cache.episodes[i]["task_name"] for i in train_eps}
     print(f"{len(train_eps)} demos of {len(tasks)} task(s), {len(data)} windows at {cache.resolution} px", flush=True)
     channels = tuple(int(c) for c in args.channels.split(","))
-    model = PlainBC(tasks, 5, cache.actions.shape[1], keypoints=args.keypoints, channels=channels)
+    model = PlainBC(tasks, 5, cache.actions.shape[1], keypoints=args.keypoints, hidden=args.hidden,
+                    channels=channels)
     arm_mean, arm_std = (torch.from_numpy(a) for a in arm_stats(cache, train_eps, gripper_dim=-1))
     model.arm_mean, model.arm_std, model.loss = arm_mean, arm_std, args.loss
     opt = torch.optim.AdamW(model.parameters(), lr=args.lr, weight_decay=1e-4)
