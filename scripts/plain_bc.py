@@ -113,6 +113,8 @@ def main() -> None:
     ap.add_argument("--keypoints", type=int, default=32)
     ap.add_argument("--channels", default="32,64,64,128", help="conv channels, strides 2, 1, 2, 1")
     ap.add_argument("--hidden", type=int, default=512, help="width of the MLP's two hidden layers")
+    ap.add_argument("--evaluate-only", action="store_true",
+                    help="load OUT/model.pt (trained with the same arguments) and only evaluate it")
     args = ap.parse_args()
     torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "1")))
     torch.manual_seed(args.seed)
@@ -145,7 +147,9 @@ def main() -> None:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     start = time.time()
-    for step in range(args.steps):
+    if args.evaluate_only:
+        model.load_state_dict(torch.load(out / "model.pt"))
+    for step in range(0 if args.evaluate_only else args.steps):
         data.set_epoch(step)
         batch = collate([data[int(i)] for i in rng.integers(0, len(data), args.batch_size)])
         ids = torch.tensor([tasks.index(task_of[t]) for t in batch["instruction"]])
@@ -157,11 +161,16 @@ def main() -> None:
         sched.step()
         if step % 250 == 0 or step == args.steps - 1:
             print(f"step {step} loss {loss.item():.4f} ({time.time() - start:.0f} s)", flush=True)
-    torch.save(model.state_dict(), out / "model.pt")
+    if not args.evaluate_only:
+        torch.save(model.state_dict(), out / "model.pt")
+    eval_dir = f"eval-{args.episodes}ep" if args.evaluate_only else "eval"  # keeps the training run's own
     collect = json.loads((Path(dataset) / "meta" / "unilact.json").read_text())["collect"]
-    result = evaluate(BCPolicy(model, task_of, cache.resolution), tasks, out / "eval", episodes=args.episodes,
+    result = evaluate(BCPolicy(model, task_of, cache.resolution), tasks, out / eval_dir, episodes=args.episodes,
                       seen_tasks=tasks, max_steps=250, num_envs=5, camera=collect["camera"],
                       resolution=collect["resolution"], progress=False)  # fmt: skip
+    if args.evaluate_only:
+        print({t: r["successes"] for t, r in result["tasks"].items()}, "seen", result["seen"])
+        return
     write_json_atomic(out / "bc.json", {"args": vars(args), "train_s": time.time() - start,
                                         "params": sum(p.numel() for p in model.parameters())})  # fmt: skip
     print({t: r["successes"] for t, r in result["tasks"].items()}, "seen", result["seen"])
