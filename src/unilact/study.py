@@ -665,7 +665,8 @@ def _cost_lines(cfg: Config, s: dict) -> list[str]:
     for name, sec in seconds.items():
         kinds.setdefault(stage_kind(name), []).append(sec)
     total, busy = sum(seconds.values()), s.get("busy_wall_seconds")
-    clock = (f" On the clock the study has taken **{_duration(busy)}** so far (the time during which at least one "
+    so_far = "" if s["complete"] else " so far"
+    clock = (f" On the clock the study has taken **{_duration(busy)}**{so_far} (the time during which at least one "
              "stage ran: evaluations in the background overlap the next cell's training, and the gaps between "
              "sessions do not count)." if busy else "")  # fmt: skip
     lines = ["## What it cost", "",
