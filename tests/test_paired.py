@@ -7,7 +7,7 @@ import pytest
 
 from unilact.config import load_config
 from unilact.errors import UnilactError
-from unilact.eval.paired import format_difference, paired_bootstrap, paired_difference
+from unilact.eval.paired import format_difference, paired_bootstrap, paired_difference, percentile_interval
 
 
 def test_paired_bootstrap_known_cases():
@@ -22,6 +22,23 @@ def test_paired_bootstrap_known_cases():
     assert paired_bootstrap(a, b, seed=1) == paired_bootstrap(a, b, seed=1)  # deterministic
     with pytest.raises(UnilactError, match="group 0 has 3 and 2 episodes"):
         paired_bootstrap([np.ones(3)], [np.ones(2)])
+
+
+def test_an_interval_ending_at_a_float_round_off_of_zero_is_no_difference():
+    # the replicates are sums of per-task fractions: a replicate that is exactly 0 can be -1e-18
+    boot = np.r_[np.linspace(-0.2, -0.01, 95), np.full(5, -1e-18)]
+    lo, hi, differs = percentile_interval(boot, 0.95)
+    assert hi == 0.0 and not differs
+    assert percentile_interval(boot - 1e-3, 0.95)[2]  # a real gap below 0 still differs
+
+
+def test_a_real_case_whose_interval_ended_at_minus_1e_18_is_no_difference():
+    rng = np.random.default_rng(0)  # 7 tasks x 50 episodes: the interval's upper end came out -9.7e-19
+    for _ in range(331):  # the 331st draw of 7 tasks, each b's then a's 50 outcomes
+        pairs = [(rng.random(50) < 0.5, rng.random(50) < 0.5) for _ in range(7)]
+    b, a = [p[0] for p in pairs], [p[1] for p in pairs]
+    d = paired_bootstrap(a, b, n_boot=2000, seed=0)
+    assert d["hi"] == 0.0 and not d["differs"] and d["diff"] == pytest.approx(-0.0714, abs=1e-4)
 
 
 def test_pairing_tells_apart_what_unpaired_intervals_cannot():

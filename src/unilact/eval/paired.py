@@ -21,6 +21,14 @@ import numpy as np
 from unilact.errors import UnilactError
 
 
+def percentile_interval(boot: np.ndarray, level: float) -> tuple[float, float, bool]:
+    """(lo, hi, differs) of bootstrap replicates of a difference of success rates. The replicates
+    are sums of fractions, so one that is exactly 0 can come out as ±1e-18: they are rounded to 12
+    decimals first, or a 0 at the interval's end would read as a difference."""
+    lo, hi = np.quantile(np.round(boot, 12), [(1 - level) / 2, (1 + level) / 2])
+    return float(lo), float(hi), not lo <= 0.0 <= hi
+
+
 def paired_bootstrap(a: list, b: list, n_boot: int = 10_000, seed: int = 0, level: float = 0.95) -> dict:
     """Mean over groups of the per-group success-rate difference a - b, with a paired-bootstrap
     interval.
@@ -44,11 +52,10 @@ def paired_bootstrap(a: list, b: list, n_boot: int = 10_000, seed: int = 0, leve
     boot = np.zeros(n_boot)
     for d in diffs:  # the same resampled indices serve both policies: they are applied to a - b
         boot += d[rng.integers(0, len(d), size=(n_boot, len(d)))].mean(axis=1)
-    boot /= len(diffs)
-    lo, hi = np.quantile(boot, [(1 - level) / 2, (1 + level) / 2])
+    lo, hi, differs = percentile_interval(boot / len(diffs), level)
     diff = float(np.mean([d.mean() for d in diffs]))
-    return {"diff": diff, "lo": float(lo), "hi": float(hi), "level": level, "n_boot": n_boot, "groups": len(diffs),
-            "episodes": int(sum(len(d) for d in diffs)), "differs": not lo <= 0.0 <= hi}  # fmt: skip
+    return {"diff": diff, "lo": lo, "hi": hi, "level": level, "n_boot": n_boot, "groups": len(diffs),
+            "episodes": int(sum(len(d) for d in diffs)), "differs": differs}  # fmt: skip
 
 
 def episode_outcomes(result: dict, seen: bool | None = None) -> tuple[list[str], list[np.ndarray], list[list[int]]]:

@@ -20,7 +20,7 @@ from statistics import NormalDist
 import numpy as np
 
 from unilact.errors import UnilactError
-from unilact.eval.paired import aligned_outcomes
+from unilact.eval.paired import aligned_outcomes, percentile_interval
 
 
 def t_quantile(p: float, df: int) -> float:
@@ -83,12 +83,11 @@ def hierarchical_difference(a: list[dict], b: list[dict], seen: bool | None = No
         eps = rng.integers(0, ta.shape[1], size=(n_boot, ta.shape[1]))  # the same episodes for both variants
         rate_a, rate_b = ta[:, eps].mean(-1).T, tb[:, eps].mean(-1).T  # (n_boot, S)
         boot += np.take_along_axis(rate_a, pick_a, 1).mean(1) - np.take_along_axis(rate_b, pick_b, 1).mean(1)
-    boot /= len(xa)
-    lo, hi = np.quantile(boot, [(1 - level) / 2, (1 + level) / 2])
+    lo, hi, differs = percentile_interval(boot / len(xa), level)
     diff = float(np.mean([ta.mean() - tb.mean() for ta, tb in zip(xa, xb, strict=True)]))
-    return {"diff": diff, "lo": float(lo), "hi": float(hi), "level": level, "n_boot": n_boot, "tasks": names,
+    return {"diff": diff, "lo": lo, "hi": hi, "level": level, "n_boot": n_boot, "tasks": names,
             "seeds_a": len(a), "seeds_b": len(b), "episodes_per_task": int(xa[0].shape[1]),
-            "differs": not lo <= 0.0 <= hi}  # fmt: skip
+            "differs": differs}  # fmt: skip
 
 
 def pooled_seed_std(groups: list[list[float]]) -> tuple[float | None, int]:
