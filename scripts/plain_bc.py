@@ -168,11 +168,9 @@ def main() -> None:
     result = evaluate(BCPolicy(model, task_of, cache.resolution), tasks, out / eval_dir, episodes=args.episodes,
                       seen_tasks=tasks, max_steps=250, num_envs=5, camera=collect["camera"],
                       resolution=collect["resolution"], progress=False)  # fmt: skip
-    if args.evaluate_only:
-        print({t: r["successes"] for t, r in result["tasks"].items()}, "seen", result["seen"])
-        return
-    write_json_atomic(out / "bc.json", {"args": vars(args), "train_s": time.time() - start,
-                                        "params": sum(p.numel() for p in model.parameters())})  # fmt: skip
+    if not args.evaluate_only:
+        write_json_atomic(out / "bc.json", {"args": vars(args), "train_s": time.time() - start,
+                                            "params": sum(p.numel() for p in model.parameters())})  # fmt: skip
     print({t: r["successes"] for t, r in result["tasks"].items()}, "seen", result["seen"])
 
 

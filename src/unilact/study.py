@@ -506,7 +506,7 @@ def verdict(cfg: Config, summary: dict) -> str:
         by_case: dict[tuple, list[dict]] = {}
         for r in picked:
             by_case.setdefault((r["split"], r["budget"]), []).append(r)
-        items = []
+        merged: dict[tuple, list[str]] = {}  # the same variants on the same split: one item, its budgets joined
         for (split, budget), rs in by_case.items():
             whom = (f"each of the other {len(others)} variants" if len(rs) > 1 and {r["b"] for r in rs} == others
                     else _and([variant_label(cfg, r["b"]) for r in rs]))  # fmt: skip
@@ -515,10 +515,7 @@ def verdict(cfg: Config, summary: dict) -> str:
                 amount = f"{diffs[0]} points" + (" against each" if len(rs) > 1 else "")
             else:
                 amount = "; ".join(f"{_difference(r)} points against {variant_label(cfg, r['b'])}" for r in rs)
-            items.append((whom, split, f"{_demos(budget)} ({amount})"))
-        merged: dict[tuple, list[str]] = {}  # the same variants on the same split: one item, its budgets joined
-        for whom, split, at in items:
-            merged.setdefault((whom, split), []).append(at)
+            merged.setdefault((whom, split), []).append(f"{_demos(budget)} ({amount})")
         return f"{direction} " + "; ".join(f"{whom} on {split} tasks at " + " and at ".join(ats)
                                            for (whom, split), ats in merged.items())  # fmt: skip
 
