@@ -75,8 +75,9 @@ def action_loss(pred: torch.Tensor, batch: dict, kind: str, arm_mean, arm_std) -
 class BCPolicy:
     """`evaluate`'s acting interface over a PlainBC (instructions mapped to their task)."""
 
-    def __init__(self, model: PlainBC, task_of: dict[str, str], resolution: int):
+    def __init__(self, model: PlainBC, task_of: dict[str, str], resolution: int, gripper_threshold: float):
         self.model, self.task_of, self.resolution = model.eval(), task_of, resolution
+        self.gripper_threshold = gripper_threshold
 
     def reset(self) -> None:
         pass
@@ -89,7 +90,8 @@ class BCPolicy:
         a = self.model(x, ids).numpy()
         if self.model.loss == "gpt":  # outputs are normalised arm deltas and a gripper logit
             a[..., :-1] = a[..., :-1] * self.model.arm_std.numpy() + self.model.arm_mean.numpy()
-        a[..., -1] = np.where(a[..., -1] > 0, 1.0, -1.0)
+        threshold = 0.0 if self.model.loss == "gpt" else self.gripper_threshold  # gpt: a logit
+        a[..., -1] = np.where(a[..., -1] > threshold, 1.0, -1.0)
         return a
 
 
@@ -113,6 +115,9 @@ def main() -> None:
     ap.add_argument("--keypoints", type=int, default=32)
     ap.add_argument("--channels", default="32,64,64,128", help="conv channels, strides 2, 1, 2, 1")
     ap.add_argument("--hidden", type=int, default=512, help="width of the MLP's two hidden layers")
+    ap.add_argument("--gripper-threshold", type=float, default=0.3,
+                    help="with --loss l1: a regressed gripper above this closes (+1), else opens (-1). Meta-World's "
+                         "experts open at 0 or -1 and close at 0.6 or 1, so 0 would sit on the open value")
     ap.add_argument("--evaluate-only", action="store_true",
                     help="load OUT/model.pt (trained with the same arguments) and only evaluate it")
     args = ap.parse_args()
@@ -163,9 +168,9 @@ def main() -> None:
             print(f"step {step} loss {loss.item():.4f} ({time.time() - start:.0f} s)", flush=True)
     if not args.evaluate_only:
         torch.save(model.state_dict(), out / "model.pt")
-    eval_dir = f"eval-{args.episodes}ep" if args.evaluate_only else "eval"  # keeps the training run's own
+    eval_dir = f"eval-{args.episodes}ep-g{args.gripper_threshold:g}" if args.evaluate_only else "eval"  # keeps the training run's own
     collect = json.loads((Path(dataset) / "meta" / "unilact.json").read_text())["collect"]
-    result = evaluate(BCPolicy(model, task_of, cache.resolution), tasks, out / eval_dir, episodes=args.episodes,
+    result = evaluate(BCPolicy(model, task_of, cache.resolution, args.gripper_threshold), tasks, out / eval_dir, episodes=args.episodes,
                       seen_tasks=tasks, max_steps=250, num_envs=5, camera=collect["camera"],
                       resolution=collect["resolution"], progress=False)  # fmt: skip
     if not args.evaluate_only:
