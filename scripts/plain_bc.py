@@ -11,7 +11,9 @@ cache at `--resolution` (beside the dataset's default one) and takes the dataset
 (`data.holdout` 0.15, `data.split_seed` 0), optionally of a few `--tasks` only.
 
 It reuses the project's cache, windows (random shift), conv front end and evaluator; only the GPT
-is replaced by an MLP, so a gap between the two isolates the policy core.
+is replaced by an MLP, so a gap between the two isolates the policy core. The calibration's L1
+loss learnt push alone at 2 of 4 seeds here, `--loss gpt` (the core's loss) at all 4
+(docs/policy.md): prefer it for comparisons.
 """
 
 from __future__ import annotations
@@ -168,9 +170,12 @@ def main() -> None:
             print(f"step {step} loss {loss.item():.4f} ({time.time() - start:.0f} s)", flush=True)
     if not args.evaluate_only:
         torch.save(model.state_dict(), out / "model.pt")
-    eval_dir = f"eval-{args.episodes}ep-g{args.gripper_threshold:g}" if args.evaluate_only else "eval"  # keeps the training run's own
+    eval_dir = "eval"
+    if args.evaluate_only:  # beside the training run's own, named by what changed
+        eval_dir = f"eval-{args.episodes}ep" + (f"-g{args.gripper_threshold:g}" if args.loss == "l1" else "")
     collect = json.loads((Path(dataset) / "meta" / "unilact.json").read_text())["collect"]
-    result = evaluate(BCPolicy(model, task_of, cache.resolution, args.gripper_threshold), tasks, out / eval_dir, episodes=args.episodes,
+    policy = BCPolicy(model, task_of, cache.resolution, args.gripper_threshold)
+    result = evaluate(policy, tasks, out / eval_dir, episodes=args.episodes,
                       seen_tasks=tasks, max_steps=250, num_envs=5, camera=collect["camera"],
                       resolution=collect["resolution"], progress=False)  # fmt: skip
     if not args.evaluate_only:

@@ -85,6 +85,33 @@ def test_finetune_keeps_the_budget_and_records_it(tmp_path, text_dir):
     assert "Demos per task (at most 2" in (tmp_path / "ft" / "report.md").read_text()
 
 
+def test_finetune_tasks_keeps_one_task_and_refuses_unknown_ones(tmp_path, text_dir):
+    from test_lerobot import make_episode, write_dataset
+    from test_policy import stage_cfg
+    from unilact.data.cache import build_cache
+    from unilact.errors import DatasetError
+    from unilact.train.stage2 import policy_data
+    from unilact.train.stage3 import finetune
+
+    rng = np.random.default_rng(0)
+    dataset = write_dataset(tmp_path / "ds", [make_episode(rng, t=12, index=i, role="demo") for i in range(8)])
+    cfg = stage_cfg(text_dir, steps=1, holdout=0.25)
+    cache = build_cache(dataset, None, cfg.data, progress=False)
+    *_, train_all, val_all, _ = policy_data(cache, cfg, "finetune", ("demo",), [], require_labels=False)
+    one = dataclasses.replace(cfg, finetune=dataclasses.replace(cfg.finetune, tasks=["task-1"]))
+    meta = json.loads((finetune(dataset, tmp_path / "ft", one, progress=False) / "config.json").read_text())
+    assert meta["tasks"] == ["task-1"] and demos_per_task(cache, meta["train_episodes"]) == {"task-1": 3}
+    assert meta["train_episodes"] == [i for i in train_all if cache.episodes[i]["task_name"] == "task-1"]
+    assert meta["val_episodes"] == [i for i in val_all if cache.episodes[i]["task_name"] == "task-1"]
+    typo = dataclasses.replace(cfg, finetune=dataclasses.replace(cfg.finetune, tasks=["task-7"]))
+    with pytest.raises(DatasetError, match="finetune.tasks names 'task-7', which no episode has.*task-0, task-1"):
+        finetune(dataset, tmp_path / "ft-typo", typo, progress=False)
+    with pytest.raises(ConfigError, match="pretrain.tasks=.*a fine-tuning key, finetune.tasks"):
+        load_config("smoke", ["pretrain.tasks=[task-1]"]).pretrain.refuse_demo_budget("pretrain")
+    with pytest.raises(ConfigError, match=r"tasks=\[\] keeps no demos"):
+        load_config("smoke", ["finetune.tasks=[]"])
+
+
 # ---------------------------------------------------------------- the study's config and stages
 
 

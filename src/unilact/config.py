@@ -298,6 +298,8 @@ class TrainConfig:
     drawn from data.split_seed, so a smaller budget's demos are a subset of a larger one's and every
     variant and seed gets the same ones; held-out episodes never change (`data.windows.cap_demos`).
     Stages 1-2 refuse it: they train on every non-held-out episode without actions.
+    tasks (stage 3 only, `finetune.tasks`): fine-tune on the demos of these tasks only (training
+    and held-out; names as the dataset stores them, e.g. [push-v3]); None: every task's demos.
     """
 
     steps: int = 2000
@@ -315,8 +317,11 @@ class TrainConfig:
     precision: str = "fp32"
     compile: bool = False
     demos_per_task: int | None = None
+    tasks: list[str] | None = None
 
     def __post_init__(self):
+        if self.tasks is not None and not self.tasks:
+            raise ConfigError("tasks=[] keeps no demos; use null for every task's demos")
         if self.demos_per_task is not None and self.demos_per_task < 1:
             raise ConfigError(f"demos_per_task={self.demos_per_task} must be >= 1 (or null: every training demo)")
         if self.steps < 1 or self.batch_size < 1 or self.grad_accum < 1:
@@ -332,6 +337,9 @@ class TrainConfig:
             raise ConfigError(f"{section}.demos_per_task={self.demos_per_task}: stage {'1' if section == 'lam_train' else '2'} "
                               "trains on every non-held-out episode (video and demo, no actions); the demo budget "
                               "is a fine-tuning key, finetune.demos_per_task")  # fmt: skip
+        if self.tasks is not None:
+            raise ConfigError(f"{section}.tasks={self.tasks}: stages 1-2 train on every task's non-held-out "
+                              "episodes; choosing the demos' tasks is a fine-tuning key, finetune.tasks")  # fmt: skip
 
 
 TARGETS = ("u", "r", "d")  # latent target modalities of stages 2-3: unified, RGB, depth

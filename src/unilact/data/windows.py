@@ -20,7 +20,7 @@ from torch.utils.data import Dataset
 
 from unilact.data import depth as depth_norm
 from unilact.data.cache import FrameCache
-from unilact.errors import DatasetError
+from unilact.errors import DatasetError, did_you_mean
 
 ROLES_ALL = ("video", "demo")
 
@@ -74,6 +74,18 @@ def cap_demos(cache: FrameCache, episodes: list[int], per_task: int | None, seed
         rng = np.random.default_rng([seed, zlib.crc32(task.encode()), zlib.crc32(b"demo budget")])
         keep += [int(i) for i in rng.permutation(ids)[:per_task]]
     return sorted(keep)
+
+
+def keep_tasks(cache: FrameCache, episodes: list[int], tasks: list[str] | None) -> list[int]:
+    """`episodes` of the given tasks only (None: all); a task with no episode in the dataset is an error."""
+    if tasks is None:
+        return list(episodes)
+    known = list(dict.fromkeys(e["task_name"] for e in cache.episodes))
+    for t in tasks:
+        if t not in known:
+            raise DatasetError(f"{cache.path}: finetune.tasks names {t!r}, which no episode has"
+                               f"{did_you_mean(t, known)}; the dataset's tasks: {', '.join(known)}")  # fmt: skip
+    return [i for i in episodes if cache.episodes[i]["task_name"] in tasks]
 
 
 def demos_per_task(cache: FrameCache, episodes: list[int]) -> dict[str, int]:

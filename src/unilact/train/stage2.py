@@ -16,7 +16,7 @@ from safetensors.torch import load_file, save_file
 from unilact.config import Config, DataConfig, PolicyConfig, require_same
 from unilact.data.cache import FrameCache, default_cache_dir
 from unilact.data.lerobot import atomic_path, write_json_atomic
-from unilact.data.windows import PolicyWindows, cap_demos, split_episodes
+from unilact.data.windows import PolicyWindows, cap_demos, keep_tasks, split_episodes
 from unilact.errors import ConfigError, UnilactError
 from unilact.models.policy import LATENT_INPUTS, MULTI, TARGET_CODE, LatentSpec, UniLACT
 from unilact.train.loop import collate, is_main, prepare_run_dir, setup_distributed, to_device, train
@@ -150,6 +150,7 @@ def policy_data(cache: FrameCache, cfg: Config, section: str, roles, labels: lis
     tcfg = getattr(cfg, section)  # a demo budget outside stage 3 is refused by pretrain() itself
     train_eps, val_eps = split_episodes(cache, cfg.data.holdout, seed=cfg.data.split_seed, roles=roles)
     train_eps = cap_demos(cache, train_eps, tcfg.demos_per_task, seed=cfg.data.split_seed)  # held-out: unchanged
+    train_eps, val_eps = (keep_tasks(cache, eps, tcfg.tasks) for eps in (train_eps, val_eps))
     if not train_eps:
         raise UnilactError(f"{cache.path}: no episodes with role {'/'.join(roles)} for {section}")
     train_set = PolicyWindows(cache, cfg.data.action_chunk, roles=roles, episodes=train_eps, labels=labels,

@@ -179,7 +179,8 @@ def finetune(dataset: str | Path, out: str | Path, cfg: Config, init: str | Path
             "init": str(Path(init).resolve()) if init else None, "dataset": str(Path(dataset).resolve()),
             "data": dataclasses.asdict(cfg.data), "resolution": cache.resolution,
             "train_episodes": train_eps, "val_episodes": val_eps, "train_samples": len(train_set),
-            "demos_per_task_cap": cfg.finetune.demos_per_task, "demos_per_task": demos_per_task(cache, train_eps)}  # fmt: skip
+            "demos_per_task_cap": cfg.finetune.demos_per_task, "demos_per_task": demos_per_task(cache, train_eps),
+            "tasks": cfg.finetune.tasks}  # fmt: skip
 
     def step_loss(m, batch, step):
         if ft_targets:
