@@ -106,8 +106,12 @@ def test_finetune_tasks_keeps_one_task_and_refuses_unknown_ones(tmp_path, text_d
     typo = dataclasses.replace(cfg, finetune=dataclasses.replace(cfg.finetune, tasks=["task-7"]))
     with pytest.raises(DatasetError, match="finetune.tasks names 'task-7', which no episode has.*task-0, task-1"):
         finetune(dataset, tmp_path / "ft-typo", typo, progress=False)
+    assert not (tmp_path / "ft-typo").exists()  # refused before a run folder: fixed, the same --out works
+    from unilact.train.stage2 import pretrain
+
     with pytest.raises(ConfigError, match="pretrain.tasks=.*a fine-tuning key, finetune.tasks"):
-        load_config("smoke", ["pretrain.tasks=[task-1]"]).pretrain.refuse_demo_budget("pretrain")
+        pretrain(tmp_path / "lam", dataset, tmp_path / "p", load_config("smoke", ["pretrain.tasks=[task-1]"]))
+    assert not (tmp_path / "p").exists()
     with pytest.raises(ConfigError, match=r"tasks=\[\] keeps no demos"):
         load_config("smoke", ["finetune.tasks=[]"])
 

@@ -145,8 +145,6 @@ def finetune(dataset: str | Path, out: str | Path, cfg: Config, init: str | Path
                      "may change in fine-tuning")  # fmt: skip
         keep = {k: v for k, v in dataclasses.asdict(cfg.policy).items() if k in FINETUNE_ONLY}
         cfg = dataclasses.replace(cfg, policy=dataclasses.replace(pretrained, **keep))
-    if is_main():
-        prepare_run_dir(out, cfg, ("policy", "finetune", "data"))
     if lam_run is not None:
         cache, label_set = labelled_cache(lam_run, dataset, progress, cfg)
         spec = LatentSpec.from_label_set(cache.label_set(label_set))
@@ -159,6 +157,8 @@ def finetune(dataset: str | Path, out: str | Path, cfg: Config, init: str | Path
     check_held_out_unseen(val_eps, lam_run, init)
     if not any(cache.episodes[i]["has_actions"] for i in train_eps):
         raise UnilactError(f"{dataset}: the demo episodes carry no actions; nothing to fine-tune on")
+    if is_main():  # after every check against the dataset: a refused run leaves no run folder behind
+        prepare_run_dir(out, cfg, ("policy", "finetune", "data"))
     torch.manual_seed(cfg.finetune.seed)
     wanted = spec.resolve(cfg.policy.finetune_targets, "policy.finetune_targets") if spec else []
     # heads: the --init run's, plus any fine-tuning target it was not pretrained on (fresh head)
