@@ -1,0 +1,162 @@
+"""The no-latent GPT core trained by the plain BC's loop, on push alone (docs/policy.md, "Where the
+core's push failure sits"), to tell the core's model from its training loop.
+
+    python scripts/core_in_bc_loop.py --like RUN --out DIR [--seed S] [overrides...]
+
+RUN is a `unilact finetune 'finetune.tasks=[push-v3]'` run: its dataset cache and its training /
+held-out demos are used. The model is `UniLACT(cfg.policy)` with no latents (the cpu preset plus
+the overrides); the loop is scripts/plain_bc.py's: AdamW with PyTorch's betas, one-cycle lr, no
+clipping, batch 64, lr 1e-3, 2,000 steps, shift 4. Variants of the model, each a measured piece:
+`--no-pool-token` (the conv front end's pooled token zeroed), `--first-kernel 3` (the front end's
+first conv 3x3 like the BC's, not 5x5), `--init default` (the front end and visual projection at
+PyTorch's fan-in init instead of GPT-2's N(0, 0.02)), `--head bc` (the core's front end's keypoints
+straight into the BC's 2-layer ReLU MLP of width 512, no tokens, no transformer). Writes
+DIR/model.pt, DIR/eval/eval.json (50 push episodes, eval seed 0) and prints the train / held-out
+arm L1 (dataset units, every second window, shift 0).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from unilact.config import load_config
+from unilact.data.cache import FrameCache, default_cache_dir
+from unilact.data.windows import PolicyWindows
+from unilact.eval.rollout import evaluate
+from unilact.models import encoders
+from unilact.models.policy import UniLACT
+from unilact.policy import Policy
+from unilact.train.loop import collate
+from unilact.train.stage3 import action_loss, arm_stats
+
+
+class BCHead(nn.Module):
+    """The core's conv front end -> keypoints (B, 2K) -> the plain BC's MLP -> arm / gripper outputs."""
+
+    def __init__(self, core: UniLACT, hidden: int = 512):
+        super().__init__()
+        self.enc, self.cfg, self.latent = core.image, core.cfg, None
+        self.chunk, self.action_dim, self.gripper_dim = core.chunk, core.action_dim, core.gripper_dim
+        k = self.enc.to_maps.out_channels
+        self.mlp = nn.Sequential(nn.Linear(2 * k, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU(),
+                                 nn.Linear(hidden, self.chunk * self.action_dim))  # fmt: skip
+        self.register_buffer("arm_mean", core.arm_mean.clone())
+        self.register_buffer("arm_std", core.arm_std.clone())
+
+    def forward(self, rgb, texts, *_):
+        x = rgb.float() / 255.0
+        xy = self.enc.softmax(self.enc.to_maps(self.enc.stem((x - 0.5) / 0.5))).flatten(1)
+        out = self.mlp(xy).view(-1, self.chunk, self.action_dim)
+        return {"arm": out[..., :-1], "gripper": out[..., -1]}
+
+    def generate(self, rgb, texts, decode=False):
+        return self(rgb, texts)
+
+    actions = UniLACT.actions
+
+
+def patch_front_end(first_kernel: int, no_pool_token: bool) -> None:
+    """Change ConvKeypoints for this process: its first conv's kernel, its pooled token zeroed."""
+    init, forward = encoders.ConvKeypoints.__init__, encoders.ConvKeypoints.forward
+
+    def new_init(self, *a, **k):
+        init(self, *a, **k)
+        if first_kernel != 5:
+            c = self.stem[0].out_channels
+            self.stem[0] = nn.Conv2d(3, c, first_kernel, stride=2, padding=first_kernel // 2)
+
+    def new_forward(self, x):
+        t = forward(self, x)
+        return torch.cat([t[:, :-1], torch.zeros_like(t[:, -1:])], 1) if no_pool_token else t
+
+    encoders.ConvKeypoints.__init__, encoders.ConvKeypoints.forward = new_init, new_forward
+
+
+def arm_l1(model, cache: FrameCache, episodes: list[int]) -> float:
+    """Mean |predicted - true| arm action over every second window of `episodes` (shift 0)."""
+    windows = PolicyWindows(cache, model.chunk, ("demo",), episodes, shift=0)
+    total, n = 0.0, 0
+    with torch.no_grad():
+        for start in range(0, len(windows), 256):
+            b = collate([windows[i] for i in range(start, min(start + 256, len(windows)), 2)])
+            a = model.actions(model.generate(b["rgb"], b["instruction"], decode=False))
+            m = b["action_mask"]
+            total += (a - b["actions"]).abs()[..., :-1].mean(-1)[m].sum().item()
+            n += int(m.sum())
+    return total / n
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--like", required=True)
+    ap.add_argument("--out", required=True)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--steps", type=int, default=2000)
+    ap.add_argument("--batch-size", type=int, default=64)
+    ap.add_argument("--lr", type=float, default=1e-3)
+    ap.add_argument("--shift", type=int, default=4)
+    ap.add_argument("--no-pool-token", action="store_true")
+    ap.add_argument("--first-kernel", type=int, default=5)
+    ap.add_argument("--init", choices=["gpt2", "default"], default="gpt2")
+    ap.add_argument("--head", choices=["core", "bc"], default="core")
+    ap.add_argument("overrides", nargs="*", help="config overrides, e.g. policy.mlp_hidden=512")
+    args = ap.parse_args()
+    torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "1")))
+    patch_front_end(args.first_kernel, args.no_pool_token)
+    cfg = load_config("cpu", args.overrides)
+    meta = json.loads((Path(args.like) / "config.json").read_text())
+    cache = FrameCache(default_cache_dir(meta["dataset"]))
+    train_eps, val_eps = meta["train_episodes"], meta["val_episodes"]
+    torch.manual_seed(args.seed)
+    model = UniLACT(cfg.policy, None, cache.actions.shape[1], meta["chunk"], [])
+    if args.init == "default":
+        for mod in model.image.modules():
+            if isinstance(mod, (nn.Conv2d, nn.Linear)):
+                mod.reset_parameters()
+        nn.init.uniform_(model.image.kp_proj, -1 / math.sqrt(2), 1 / math.sqrt(2))
+        model.visual_proj.reset_parameters()
+    mean, std = arm_stats(cache, train_eps, -1)
+    model.arm_mean.copy_(torch.from_numpy(mean))
+    model.arm_std.copy_(torch.from_numpy(std))
+    if args.head == "bc":
+        model = BCHead(model)
+    data = PolicyWindows(cache, model.chunk, ("demo",), train_eps, shift=args.shift, seed=args.seed)
+    opt = torch.optim.AdamW(model.parameters(), lr=args.lr, weight_decay=1e-4)
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, args.lr, total_steps=args.steps, pct_start=0.05)
+    rng = np.random.default_rng(args.seed)
+    start = time.time()
+    model.train()
+    for step in range(args.steps):
+        data.set_epoch(step)
+        batch = collate([data[int(i)] for i in rng.integers(0, len(data), args.batch_size)])
+        loss, _ = action_loss(model, model(batch["rgb"], batch["instruction"], None, None, True), batch)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        sched.step()
+        if step % 250 == 0 or step == args.steps - 1:
+            print(f"step {step} loss {loss.item():.4f} ({time.time() - start:.0f} s)", flush=True)
+    model.eval()
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    torch.save(model.state_dict(), out / "model.pt")
+    print(f"train arm L1 {arm_l1(model, cache, train_eps):.4f} held-out {arm_l1(model, cache, val_eps):.4f}", flush=True)
+    tasks = sorted({cache.episodes[i]["task_name"] for i in train_eps})
+    collect = json.loads((Path(meta["dataset"]) / "meta" / "unilact.json").read_text())["collect"]
+    result = evaluate(Policy(model, {"resolution": cache.resolution}), tasks, out / "eval", episodes=50,
+                      seen_tasks=tasks, max_steps=250, num_envs=5, camera=collect["camera"],
+                      resolution=collect["resolution"], progress=False)  # fmt: skip
+    print({t: r["successes"] for t, r in result["tasks"].items()})
+
+
+if __name__ == "__main__":
+    main()
