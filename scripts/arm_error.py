@@ -5,7 +5,7 @@
 DIR is a scripts/plain_bc.py output (bc.json + model.pt; its `--dataset`'s one split, push demos)
 or a `unilact finetune` run (its own train / held-out episodes). The error is the mean |predicted -
 true| arm action in dataset units over every second window (shift 0) of the push demos, with the
-gripper's agreement beside it; the same measure as scripts/core_in_bc_loop.py prints.
+gripper's agreement beside it; scripts/core_in_bc_loop.py prints the same measure.
 """
 
 from __future__ import annotations
@@ -27,9 +27,9 @@ from unilact.train.stage3 import arm_stats
 TASK = "push-v3"
 
 
-def error(act, cache: FrameCache, episodes: list[int]) -> tuple[float, float]:
+def error(act, cache: FrameCache, episodes: list[int], chunk: int = 5) -> tuple[float, float]:
     """(arm L1, gripper agreement) of act(batch) -> (B, k, A) actions over `episodes`' windows."""
-    windows = PolicyWindows(cache, 5, ("demo",), episodes, shift=0)
+    windows = PolicyWindows(cache, chunk, ("demo",), episodes, shift=0)
     arm = grip = 0.0
     n = 0
     for start in range(0, len(windows), 256):

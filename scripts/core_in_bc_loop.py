@@ -5,14 +5,14 @@ core's push failure sits"), to tell the core's model from its training loop.
 
 RUN is a `unilact finetune 'finetune.tasks=[push-v3]'` run: its dataset cache and its training /
 held-out demos are used. The model is `UniLACT(cfg.policy)` with no latents (the cpu preset plus
-the overrides); the loop is scripts/plain_bc.py's: AdamW with PyTorch's betas, one-cycle lr, no
+the overrides); the loop is scripts/plain_bc.py's `fit`: AdamW with PyTorch's betas, one-cycle lr, no
 clipping, batch 64, lr 1e-3, 2,000 steps, shift 4. Variants of the model, each a measured piece:
 `--no-pool-token` (the conv front end's pooled token zeroed), `--first-kernel 3` (the front end's
 first conv 3x3 like the BC's, not 5x5), `--init default` (the front end and visual projection at
 PyTorch's fan-in init instead of GPT-2's N(0, 0.02)), `--head bc` (the core's front end's keypoints
 straight into the BC's 2-layer ReLU MLP of width 512, no tokens, no transformer). Writes
 DIR/model.pt, DIR/eval/eval.json (50 push episodes, eval seed 0) and prints the train / held-out
-arm L1 (dataset units, every second window, shift 0).
+arm L1 (scripts/arm_error.py's measure).
 """
 
 from __future__ import annotations
@@ -21,11 +21,11 @@ import argparse
 import json
 import math
 import os
-import time
 from pathlib import Path
 
-import numpy as np
 import torch
+from arm_error import error
+from plain_bc import fit
 from torch import nn
 
 from unilact.config import load_config
@@ -35,7 +35,6 @@ from unilact.eval.rollout import evaluate
 from unilact.models import encoders
 from unilact.models.policy import UniLACT
 from unilact.policy import Policy
-from unilact.train.loop import collate
 from unilact.train.stage3 import action_loss, arm_stats
 
 
@@ -81,20 +80,6 @@ def patch_front_end(first_kernel: int, no_pool_token: bool) -> None:
     encoders.ConvKeypoints.__init__, encoders.ConvKeypoints.forward = new_init, new_forward
 
 
-def arm_l1(model, cache: FrameCache, episodes: list[int]) -> float:
-    """Mean |predicted - true| arm action over every second window of `episodes` (shift 0)."""
-    windows = PolicyWindows(cache, model.chunk, ("demo",), episodes, shift=0)
-    total, n = 0.0, 0
-    with torch.no_grad():
-        for start in range(0, len(windows), 256):
-            b = collate([windows[i] for i in range(start, min(start + 256, len(windows)), 2)])
-            a = model.actions(model.generate(b["rgb"], b["instruction"], decode=False))
-            m = b["action_mask"]
-            total += (a - b["actions"]).abs()[..., :-1].mean(-1)[m].sum().item()
-            n += int(m.sum())
-    return total / n
-
-
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--like", required=True)
@@ -130,26 +115,20 @@ def main() -> None:
     if args.head == "bc":
         model = BCHead(model)
     data = PolicyWindows(cache, model.chunk, ("demo",), train_eps, shift=args.shift, seed=args.seed)
-    opt = torch.optim.AdamW(model.parameters(), lr=args.lr, weight_decay=1e-4)
-    sched = torch.optim.lr_scheduler.OneCycleLR(opt, args.lr, total_steps=args.steps, pct_start=0.05)
-    rng = np.random.default_rng(args.seed)
-    start = time.time()
     model.train()
-    for step in range(args.steps):
-        data.set_epoch(step)
-        batch = collate([data[int(i)] for i in rng.integers(0, len(data), args.batch_size)])
-        loss, _ = action_loss(model, model(batch["rgb"], batch["instruction"], None, None, True), batch)
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-        sched.step()
-        if step % 250 == 0 or step == args.steps - 1:
-            print(f"step {step} loss {loss.item():.4f} ({time.time() - start:.0f} s)", flush=True)
+    fit(model, data, lambda batch: action_loss(model, model(batch["rgb"], batch["instruction"], None, None, True), batch)[0],
+        args.steps, args.batch_size, args.lr, args.seed)  # fmt: skip
     model.eval()
+
+    def act(b: dict) -> torch.Tensor:
+        return model.actions(model.generate(b["rgb"], b["instruction"], decode=False))
+
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     torch.save(model.state_dict(), out / "model.pt")
-    print(f"train arm L1 {arm_l1(model, cache, train_eps):.4f} held-out {arm_l1(model, cache, val_eps):.4f}", flush=True)
+    with torch.no_grad():
+        (train_l1, _), (val_l1, _) = (error(act, cache, eps, model.chunk) for eps in (train_eps, val_eps))
+    print(f"train arm L1 {train_l1:.4f} held-out {val_l1:.4f}", flush=True)
     tasks = sorted({cache.episodes[i]["task_name"] for i in train_eps})
     collect = json.loads((Path(meta["dataset"]) / "meta" / "unilact.json").read_text())["collect"]
     result = evaluate(Policy(model, {"resolution": cache.resolution}), tasks, out / "eval", episodes=50,

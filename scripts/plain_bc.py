@@ -74,6 +74,24 @@ def action_loss(pred: torch.Tensor, batch: dict, kind: str, arm_mean, arm_std) -
     return arm + 0.1 * (grip * mask).sum() / mask.sum()
 
 
+def fit(model: nn.Module, data: PolicyWindows, step_loss, steps: int, batch_size: int, lr: float, seed: int) -> None:
+    """The BC's loop: AdamW (PyTorch's betas, weight decay 1e-4) with a one-cycle lr, no clipping,
+    batches of random windows drawn from `seed`; step_loss(batch) -> the loss."""
+    opt = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=1e-4)
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, lr, total_steps=steps, pct_start=0.05)
+    rng = np.random.default_rng(seed)
+    start = time.time()
+    for step in range(steps):
+        data.set_epoch(step)
+        loss = step_loss(collate([data[int(i)] for i in rng.integers(0, len(data), batch_size)]))
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        sched.step()
+        if step % 250 == 0 or step == steps - 1:
+            print(f"step {step} loss {loss.item():.4f} ({time.time() - start:.0f} s)", flush=True)
+
+
 class BCPolicy:
     """`evaluate`'s acting interface over a PlainBC (instructions mapped to their task)."""
 
@@ -148,26 +166,18 @@ def main() -> None:
                     channels=channels)
     arm_mean, arm_std = (torch.from_numpy(a) for a in arm_stats(cache, train_eps, gripper_dim=-1))
     model.arm_mean, model.arm_std, model.loss = arm_mean, arm_std, args.loss
-    opt = torch.optim.AdamW(model.parameters(), lr=args.lr, weight_decay=1e-4)
-    sched = torch.optim.lr_scheduler.OneCycleLR(opt, args.lr, total_steps=args.steps, pct_start=0.05)
-    rng = np.random.default_rng(args.seed)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     start = time.time()
     if args.evaluate_only:
         model.load_state_dict(torch.load(out / "model.pt"))
-    for step in range(0 if args.evaluate_only else args.steps):
-        data.set_epoch(step)
-        batch = collate([data[int(i)] for i in rng.integers(0, len(data), args.batch_size)])
-        ids = torch.tensor([tasks.index(task_of[t]) for t in batch["instruction"]])
-        pred = model(batch["rgb"], ids)
-        loss = action_loss(pred, batch, args.loss, arm_mean, arm_std)
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-        sched.step()
-        if step % 250 == 0 or step == args.steps - 1:
-            print(f"step {step} loss {loss.item():.4f} ({time.time() - start:.0f} s)", flush=True)
+    else:
+
+        def step_loss(batch: dict) -> torch.Tensor:
+            ids = torch.tensor([tasks.index(task_of[t]) for t in batch["instruction"]])
+            return action_loss(model(batch["rgb"], ids), batch, args.loss, arm_mean, arm_std)
+
+        fit(model, data, step_loss, args.steps, args.batch_size, args.lr, args.seed)
     if not args.evaluate_only:
         torch.save(model.state_dict(), out / "model.pt")
     eval_dir = "eval"
