@@ -8,8 +8,10 @@ held-out demos are used. The model is `UniLACT(cfg.policy)` with no latents (the
 the overrides); the loop is scripts/plain_bc.py's `fit`: AdamW with PyTorch's betas, one-cycle lr, no
 clipping, batch 64, lr 1e-3, 2,000 steps, shift 4. Variants of the model, each a measured piece:
 `--no-pool-token` (the conv front end's pooled token zeroed), `--first-kernel 3` (the front end's
-first conv 3x3 like the BC's, not 5x5), `--init default` (the front end and visual projection at
-PyTorch's fan-in init instead of GPT-2's N(0, 0.02)), `--head bc` (the core's front end's keypoints
+first conv 3x3 like the BC's, not 5x5: `policy.conv_first_kernel`), `--init default` (the front end
+and visual projection at PyTorch's fan-in init instead of GPT-2's N(0, 0.02): `policy.conv_init=fan_in`;
+the fifth session's runs swapped the 3x3 conv in after construction: the same model, other random
+draws), `--head bc` (the core's front end's keypoints
 straight into the BC's 2-layer ReLU MLP of width 512, no tokens, no transformer). Writes
 DIR/model.pt, DIR/eval/eval.json (50 push episodes, eval seed 0) and prints the train / held-out
 arm L1 (scripts/arm_error.py's measure).
@@ -19,7 +21,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 from pathlib import Path
 
@@ -63,21 +64,16 @@ class BCHead(nn.Module):
     actions = UniLACT.actions
 
 
-def patch_front_end(first_kernel: int, no_pool_token: bool) -> None:
-    """Change ConvKeypoints for this process: its first conv's kernel, its pooled token zeroed."""
-    init, forward = encoders.ConvKeypoints.__init__, encoders.ConvKeypoints.forward
+def zero_pool_token() -> None:
+    """Change ConvKeypoints for this process: its pooled token zeroed."""
+    forward = encoders.ConvKeypoints.forward
 
-    def new_init(self, *a, **k):
-        init(self, *a, **k)
-        if first_kernel != 5:
-            c = self.stem[0].out_channels
-            self.stem[0] = nn.Conv2d(3, c, first_kernel, stride=2, padding=first_kernel // 2)
+    def new_forward(self, x, with_xy=False):
+        t, xy = forward(self, x, with_xy=True)
+        t = torch.cat([t[:, :-1], torch.zeros_like(t[:, -1:])], 1)
+        return (t, xy) if with_xy else t
 
-    def new_forward(self, x):
-        t = forward(self, x)
-        return torch.cat([t[:, :-1], torch.zeros_like(t[:, -1:])], 1) if no_pool_token else t
-
-    encoders.ConvKeypoints.__init__, encoders.ConvKeypoints.forward = new_init, new_forward
+    encoders.ConvKeypoints.forward = new_forward
 
 
 def main() -> None:
@@ -96,19 +92,15 @@ def main() -> None:
     ap.add_argument("overrides", nargs="*", help="config overrides, e.g. policy.mlp_hidden=512")
     args = ap.parse_args()
     torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "1")))
-    patch_front_end(args.first_kernel, args.no_pool_token)
-    cfg = load_config("cpu", args.overrides)
+    if args.no_pool_token:
+        zero_pool_token()
+    init = {"gpt2": "gpt2", "default": "fan_in"}[args.init]
+    cfg = load_config("cpu", [f"policy.conv_first_kernel={args.first_kernel}", f"policy.conv_init={init}", *args.overrides])
     meta = json.loads((Path(args.like) / "config.json").read_text())
     cache = FrameCache(default_cache_dir(meta["dataset"]))
     train_eps, val_eps = meta["train_episodes"], meta["val_episodes"]
     torch.manual_seed(args.seed)
     model = UniLACT(cfg.policy, None, cache.actions.shape[1], meta["chunk"], [])
-    if args.init == "default":
-        for mod in model.image.modules():
-            if isinstance(mod, (nn.Conv2d, nn.Linear)):
-                mod.reset_parameters()
-        nn.init.uniform_(model.image.kp_proj, -1 / math.sqrt(2), 1 / math.sqrt(2))
-        model.visual_proj.reset_parameters()
     mean, std = arm_stats(cache, train_eps, -1)
     model.arm_mean.copy_(torch.from_numpy(mean))
     model.arm_std.copy_(torch.from_numpy(std))

@@ -46,6 +46,23 @@ def test_policy_with_conv_front_end_decodes_and_trains(text_dir):
     assert SPEC.queries == out["logits"]["u"].shape[1]
 
 
+def test_fan_in_init_starts_the_keypoints_spread_and_the_first_kernel_is_a_key(text_dir):
+    rgb, texts, _ = inputs()
+    spread, first = {}, {}
+    for init in ("gpt2", "fan_in"):
+        model = tiny_model(text_dir, encoder="conv", conv_channels=[8, 8], keypoints=4, conv_init=init,
+                           conv_first_kernel=3)  # fmt: skip
+        first[init] = model.image.stem[0].weight
+        with torch.no_grad():
+            spread[init] = model.image(rgb.float() / 255, with_xy=True)[1].std(0).mean()
+    assert first["fan_in"].shape == (8, 3, 3, 3)
+    assert abs(first["gpt2"].std() - 0.02) < 0.005  # GPT-2's N(0, 0.02)
+    assert abs(first["fan_in"].std() - 27**-0.5 / 3**0.5) < 0.02  # kaiming-uniform: U(+-1 / sqrt(fan-in 27))
+    assert spread["fan_in"] > 2 * spread["gpt2"]  # under N(0, 0.02) the keypoint maps start flat
+    with pytest.raises(ConfigError, match="conv_init"):
+        PolicyConfig(encoder="conv", conv_init="xavier")
+
+
 def test_conv_front_end_refuses_pooling():
     with pytest.raises(ConfigError, match="visual_pool"):
         PolicyConfig(encoder="conv", visual_pool=4)
@@ -54,7 +71,7 @@ def test_conv_front_end_refuses_pooling():
 def test_pooled_text_is_one_token_that_ignores_padding_and_depends_on_the_words(text_dir):
     model = tiny_model(text_dir, text_pool=True)
     rgb, _, codes = inputs(b=2)
-    x, valid = model.prefix(rgb, ["push", "open the drawer please now"])
+    x, valid, _ = model.prefix(rgb, ["push", "open the drawer please now"])
     assert x.shape[1] == 1 + model.n_visual and valid.all()
     orig = model.text.forward
 

@@ -43,7 +43,9 @@ def inputs(b=3, seed=0):
     return rgb, texts, torch.randint(0, 16, (b, 4), generator=g)
 
 
+KEYPOINT_SKIP = {"action_skip": True, "skip_input": "keypoints", "encoder": "conv", "conv_channels": [8, 8], "keypoints": 4}
 HEADS = [{}, {"action_skip": True}] + [{"action_skip": True, "action_context": c} for c in ("latents", "codes")]
+HEADS += [{**KEYPOINT_SKIP, "action_context": c} for c in ("latents", "codes")]
 
 
 @pytest.mark.parametrize("head", HEADS)
@@ -94,6 +96,22 @@ def test_action_skip_route_reads_the_image_and_text_past_the_transformer(text_di
         a, b = (model.generate(x, texts, decode=False)["arm"] for x in (rgb, other))
         c = model.generate(rgb, ["close the window"] * 3, decode=False)["arm"]
         assert torch.equal(a, b) != skip and torch.equal(a, c) != skip  # exact: no other route exists
+
+
+def test_keypoint_skip_reads_the_raw_keypoints_not_the_tokens(text_dir):
+    rgb, texts, _ = inputs()
+    other = torch.flip(rgb, dims=[-1])
+    for source in ("tokens", "keypoints"):
+        kw = {**KEYPOINT_SKIP, "skip_input": source, "action_context": "latents"}
+        model = tiny_model(text_dir, **kw)
+        assert model.skip_proj.in_features == 32 + (2 * 4 if source == "keypoints" else 5 * 32)
+        with torch.no_grad():  # kill the token route: every visual token is the same constant
+            for p in (model.image.kp_proj, model.image.pool_proj.weight, model.visual_proj.weight):
+                p.zero_()
+        a, b = (model.generate(x, texts, decode=False)["arm"] for x in (rgb, other))
+        assert torch.equal(a, b) == (source == "tokens")  # only the raw (x, y) still carry o_t
+    with pytest.raises(ConfigError, match="skip_input"):
+        tiny_policy_cfg(text_dir, skip_input="keypoints", action_skip=True)  # the vit encoder has no keypoints
 
 
 @pytest.mark.parametrize("context", ["all", "latents", "codes"])

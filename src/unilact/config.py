@@ -363,6 +363,10 @@ class PolicyConfig:
         conv_channels, keypoints: the `conv` encoder (a conv stem with a spatial softmax, one token
             per keypoint plus one pooled token; docs/policy.md): channels of its conv layers
             (strides 2, 1, 2, 1, ...) and the number of keypoint maps. Its tokens are enc_width wide.
+        conv_first_kernel: the `conv` encoder's first kernel (later ones are 3 x 3).
+        conv_init: `gpt2` (the `conv` encoder and visual projection at N(0, 0.02) like the rest of
+            the GPT) or `fan_in` (PyTorch's default init for them, as a plain BC's conv stem);
+            docs/policy.md.
     GPT:
         width, depth, heads, dropout: the causal transformer (paper: GPT-2 12 x 768 x 12).
     Latent pretraining (stage 2):
@@ -379,6 +383,9 @@ class PolicyConfig:
             encoded visual tokens, flattened, and the mean instruction token go through one linear
             layer to a vector joined to every action query's output (docs/policy.md). False = the
             action queries' outputs only (the paper's head).
+        skip_input: what of o_t the skip route reads: `tokens` (the encoder's tokens as the
+            transformer gets them, flattened) or `keypoints` (the `conv` encoder's raw (x, y)
+            keypoints, as a plain BC's MLP reads them; docs/policy.md).
         action_context: what the action queries attend to: `all` (text, o_t and the latents; the
             paper), `latents` (the latent segment only: o_t and the text reach the actions through
             the skip route alone, so a policy without latents is exactly a plain BC) or `codes`
@@ -407,6 +414,8 @@ class PolicyConfig:
     visual_pool: int = 0
     conv_channels: list[int] = field(default_factory=lambda: [32, 64, 64, 128])
     keypoints: int = 32
+    conv_first_kernel: int = 5
+    conv_init: str = "gpt2"
     width: int = 256
     depth: int = 4
     heads: int = 4
@@ -416,6 +425,7 @@ class PolicyConfig:
     finetune_targets: list[str] = field(default_factory=lambda: ["u"])
     latent_mask_prob: float = 0.5
     action_skip: bool = False
+    skip_input: str = "tokens"
     action_context: str = "all"
     plan_source: str = "labels"
     mlp_hidden: int = 256
@@ -435,6 +445,9 @@ class PolicyConfig:
         if self.encoder == "conv" and (not self.conv_channels or self.keypoints < 1):
             raise ConfigError(f"policy.conv_channels={self.conv_channels} / keypoints={self.keypoints}: need at least one "
                               "conv layer and one keypoint")  # fmt: skip
+        if self.conv_init not in ("gpt2", "fan_in") or self.conv_first_kernel not in (1, 3, 5, 7):
+            raise ConfigError(f"policy.conv_init={self.conv_init!r} must be 'gpt2' or 'fan_in' and "
+                              f"policy.conv_first_kernel={self.conv_first_kernel} one of 1, 3, 5, 7")  # fmt: skip
         if self.image_size % self.patch:
             raise ConfigError(f"policy.image_size={self.image_size} is not a multiple of policy.patch={self.patch}")
         for w, h, name in ((self.width, self.heads, "width"), (self.enc_width, self.enc_heads, "enc_width")):
@@ -450,6 +463,11 @@ class PolicyConfig:
             raise ConfigError("policy.targets is empty; stage 2 needs at least one target modality")
         if self.action_context not in ("all", "latents", "codes"):
             raise ConfigError(f"policy.action_context={self.action_context!r} must be 'all', 'latents' or 'codes'")
+        if self.skip_input not in ("tokens", "keypoints"):
+            raise ConfigError(f"policy.skip_input={self.skip_input!r} must be 'tokens' or 'keypoints'")
+        if self.skip_input == "keypoints" and (self.encoder != "conv" or not self.action_skip):
+            raise ConfigError(f"policy.skip_input='keypoints' reads the conv encoder's keypoints on the skip route; it "
+                              f"needs policy.encoder='conv' (is {self.encoder!r}) and policy.action_skip=true")  # fmt: skip
         if self.plan_source not in ("labels", "predicted"):
             raise ConfigError(f"policy.plan_source={self.plan_source!r} must be 'labels' or 'predicted'")
         if self.action_context != "all" and not self.action_skip:

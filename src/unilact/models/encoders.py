@@ -124,17 +124,18 @@ class ConvKeypoints(nn.Module):
     Token k is keypoint k's (x, y) through its own linear map (a keypoint's identity is which map it
     came from); the last token is the globally pooled feature map (what is in view, e.g. whether a
     drawer is open). Strides 2, 1, 2, 1: the keypoint maps are S/4 wide, so at 64 px a keypoint moves
-    in 1/16 of the frame steps before the softmax interpolates between them."""
+    in 1/16 of the frame steps before the softmax interpolates between them. The first conv is
+    `first_kernel` wide, the others 3."""
 
     frozen = False
     has_cls = False
 
-    def __init__(self, image_size: int, channels: list[int], keypoints: int, width: int):
+    def __init__(self, image_size: int, channels: list[int], keypoints: int, width: int, first_kernel: int = 5):
         super().__init__()
         self.image_size, self.out_dim, self.num_tokens = image_size, width, keypoints + 1
         layers, c_in = [], 3
         for i, c in enumerate(channels):
-            k, stride = (5, 2) if i == 0 else (3, 2 if i % 2 == 0 else 1)
+            k, stride = (first_kernel, 2) if i == 0 else (3, 2 if i % 2 == 0 else 1)
             layers += [nn.Conv2d(c_in, c, k, stride=stride, padding=k // 2), nn.GroupNorm(min(8, c), c), nn.ReLU()]
             c_in = c
         self.stem = nn.Sequential(*layers)
@@ -144,14 +145,16 @@ class ConvKeypoints(nn.Module):
         self.kp_bias = nn.Parameter(torch.zeros(keypoints, width))
         self.pool_proj = nn.Linear(c_in, width)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, with_xy: bool = False):
+        """-> tokens (B, K + 1, width) [, the raw keypoints (B, K, 2) with `with_xy`]."""
         if x.shape[-1] != self.image_size:
             x = F.interpolate(x, size=(self.image_size, self.image_size), mode="bilinear", align_corners=False)
         f = self.stem((x - 0.5) / 0.5)  # (B, C, S/4, S/4)
         xy = self.softmax(self.to_maps(f))  # (B, K, 2)
         kp = torch.einsum("bkc,kcw->bkw", xy, self.kp_proj) + self.kp_bias  # (B, K, width)
         pooled = self.pool_proj(f.mean((2, 3)))[:, None]  # (B, 1, width)
-        return torch.cat([kp, pooled], dim=1)
+        tokens = torch.cat([kp, pooled], dim=1)
+        return (tokens, xy) if with_xy else tokens
 
 
 def build_encoder(cfg, in_chans: int, unloaded_ok: bool = False) -> nn.Module:
@@ -164,5 +167,5 @@ def build_encoder(cfg, in_chans: int, unloaded_ok: bool = False) -> nn.Module:
             return MAEEncoder.vit_large_unloaded(in_chans)
         raise ConfigError("lam.encoder='mae' needs lam.mae_dir (a local ViTMAE checkpoint directory)")
     if cfg.encoder == "conv":  # the policy only (PolicyConfig allows it, LAMConfig does not)
-        return ConvKeypoints(cfg.image_size, list(cfg.conv_channels), cfg.keypoints, cfg.enc_width)
+        return ConvKeypoints(cfg.image_size, list(cfg.conv_channels), cfg.keypoints, cfg.enc_width, cfg.conv_first_kernel)
     return PatchViT(cfg.image_size, cfg.patch, in_chans, cfg.enc_width, cfg.enc_depth, cfg.enc_heads)

@@ -9,8 +9,9 @@ through a causal transformer. The output at BOS_m predicts z^m_1 and the output 
 z^m_{i+1}, for the target modality m the BOS asks for; the latent inputs are the LAM's unified
 codes (or, for RGB-/depth-only LAMs, their own codes). Action queries read the sequence and give a
 chunk of k actions through a 2-layer MLP and two heads (arm deltas, gripper logit); with
-`policy.action_skip` the MLP also reads the prefix's tokens directly, flattened (a plain BC's route
-beside the transformer's). A sample's
+`policy.action_skip` the MLP also reads the prefix directly (a plain BC's route beside the
+transformer's): its tokens flattened, or with `policy.skip_input=keypoints` the conv front end's raw
+keypoint coordinates and the instruction token. A sample's
 action queries can be blocked from the latent segment, which is how the policy also acts without
 decoding latents; since no position embedding is global, leaving the latent segment out at
 inference is exactly the blocked case.
@@ -19,6 +20,7 @@ inference is exactly the blocked case.
 from __future__ import annotations
 
 import contextlib
+import math
 from dataclasses import dataclass
 
 import torch
@@ -115,11 +117,13 @@ class UniLACT(nn.Module):
         self.action_queries = nn.Parameter(torch.zeros(1, chunk, w))
         self.gpt = Transformer(w, cfg.depth, cfg.heads, cfg.dropout)
         h = cfg.mlp_hidden
-        # skip route: [mean text token | V visual tokens (| N code embeddings)] (B, (1 + V [+ N]) W) -> (B, h),
-        # joined to each query; the codes part only with action_context=codes (zeros when latents are hidden)
+        # skip route: [mean text token (W) | V visual tokens (V W), or the K raw keypoints (2K) |
+        # N code embeddings (N W)] -> (B, h), joined to each query; the codes part only with
+        # action_context=codes (zeros when latents are hidden)
         self.plan_codes = cfg.action_context == "codes" and latent is not None
-        n_skip = 1 + self.n_visual + (latent.queries if self.plan_codes else 0)
-        self.skip_proj = nn.Linear(n_skip * w, h) if cfg.action_skip else None
+        n_view = 2 * cfg.keypoints if cfg.skip_input == "keypoints" else self.n_visual * w
+        n_skip = w + n_view + (latent.queries * w if self.plan_codes else 0)
+        self.skip_proj = nn.Linear(n_skip, h) if cfg.action_skip else None
         self.action_mlp = nn.Sequential(nn.Linear(w + (h if cfg.action_skip else 0), h), nn.GELU(),
                                         nn.Linear(h, h), nn.GELU())  # fmt: skip
         self.gripper_dim = None if cfg.gripper_dim is None else cfg.gripper_dim % action_dim
@@ -138,14 +142,27 @@ class UniLACT(nn.Module):
         for layer in (*self.action_mlp, self.arm_head, self.gripper_head, self.skip_proj):
             if isinstance(layer, nn.Linear):
                 layer.reset_parameters()
+        if cfg.encoder == "conv" and cfg.conv_init == "fan_in":
+            self._fan_in_front_end()
+
+    def _fan_in_front_end(self) -> None:
+        """The conv front end and visual projection at PyTorch's fan-in init, as a plain BC's conv
+        stem starts (docs/policy.md: under GPT-2's N(0, 0.02) the keypoint maps start flat)."""
+        for mod in self.image.modules():
+            if isinstance(mod, (nn.Conv2d, nn.Linear)):
+                mod.reset_parameters()
+        bound = 1 / math.sqrt(2)  # nn.Linear(2, W)'s: fan-in 2
+        nn.init.uniform_(self.image.kp_proj, -bound, bound)
+        self.visual_proj.reset_parameters()
 
     def _latent_params(self):
         return [*self.bos.values(), self.latent_pos] if self.latent is not None else []
 
     # ---- the prefix: text + o_t
 
-    def prefix(self, rgb: torch.Tensor, texts: list[str], feats: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-        """rgb (B, 3, S, S) uint8, texts -> tokens (B, Lt + V, W), key-valid mask (B, Lt + V).
+    def prefix(self, rgb: torch.Tensor, texts: list[str], feats: torch.Tensor | None = None):
+        """rgb (B, 3, S, S) uint8, texts -> tokens (B, Lt + V, W), key-valid mask (B, Lt + V), and
+        the raw keypoints (B, 2K) for the skip route with skip_input=keypoints (else None).
         feats: the frozen image encoder's (B, V', F) output for rgb, precomputed (then not run)."""
         words, text_mask = self.text(texts)  # (B, Lt, Dt), (B, Lt)
         if self.cfg.text_pool:  # one token: the mean over the instruction's tokens (a sentence embedding)
@@ -155,22 +172,29 @@ class UniLACT(nn.Module):
         keep = text_mask.any(0)  # drop padding columns no sample uses (exact: they are never attended)
         if not keep.all():
             text, text_mask = text[:, keep], text_mask[:, keep]
-        vis = self.image(rgb.float() / 255.0) if feats is None else feats.to(self.visual_proj.weight.dtype)  # (B, V', F)
+        xy = None
+        if self.cfg.skip_input == "keypoints":
+            vis, xy = self.image(rgb.float() / 255.0, with_xy=True)  # (B, K + 1, F), (B, K, 2)
+            xy = xy.flatten(1)
+        else:
+            vis = self.image(rgb.float() / 255.0) if feats is None else feats.to(self.visual_proj.weight.dtype)  # (B, V', F)
         if self.cfg.visual_pool:
             vis = _visual_pool(vis, self.cfg.visual_pool, self.image.has_cls)
         vis = self.visual_proj(vis) + self.visual_pos
         valid = torch.cat([text_mask, torch.ones(vis.shape[:2], dtype=torch.bool, device=vis.device)], dim=1)
-        return torch.cat([text, vis], dim=1), valid
+        return torch.cat([text, vis], dim=1), valid, xy
 
-    def skip(self, x: torch.Tensor, valid: torch.Tensor, plan: torch.Tensor | None = None) -> torch.Tensor | None:
-        """Prefix tokens (B, Lt + V, W) [+ the plan's code embeddings (B, N, W), action_context=codes;
-        None = no plan, zeros] -> the action MLP's direct view of them (B, h), or None."""
+    def skip(self, x: torch.Tensor, valid: torch.Tensor, xy: torch.Tensor | None = None,
+             plan: torch.Tensor | None = None) -> torch.Tensor | None:  # fmt: skip
+        """Prefix tokens (B, Lt + V, W) [or, skip_input=keypoints, their text and the raw keypoints
+        xy (B, 2K)] [+ the plan's code embeddings (B, N, W), action_context=codes; None = no plan,
+        zeros] -> the action MLP's direct view of them (B, h), or None."""
         if self.skip_proj is None:
             return None
         n_text = x.shape[1] - self.n_visual
         m = valid[:, :n_text, None].to(x.dtype)
         text = (x[:, :n_text] * m).sum(1) / m.sum(1).clamp(min=1)  # (B, W)
-        parts = [text, x[:, n_text:].flatten(1)]
+        parts = [text, x[:, n_text:].flatten(1) if xy is None else xy]
         if self.plan_codes:
             parts.append(x.new_zeros(len(x), self.latent.queries * x.shape[-1]) if plan is None else plan.flatten(1))
         return F.gelu(self.skip_proj(torch.cat(parts, 1)))
@@ -210,7 +234,7 @@ class UniLACT(nn.Module):
         block_latents: (B,) bool, action queries of these samples cannot see the latent segment.
         feats: precomputed frozen-encoder features of rgb (see `prefix`).
         -> logits {target: (B, N, K)}, arm (B, k, n_arm) normalised, gripper (B, k) logits."""
-        x, valid = self.prefix(rgb, texts, feats)
+        x, valid, xy = self.prefix(rgb, texts, feats)
         b, n_prefix = x.shape[:2]
         parts, n_lat, plan = [x], 0, None
         if target is not None:
@@ -252,7 +276,7 @@ class UniLACT(nn.Module):
                 # the codes the GPT itself predicts at each slot (teacher-forced), as at inference
                 m = self.targets[0] if target == MULTI else target
                 plan = self.plan(out["logits"][m].argmax(-1), code, block_latents)
-            out.update(self.action_out(h[:, -self.chunk :], self.skip(x_prefix, valid, plan)))
+            out.update(self.action_out(h[:, -self.chunk :], self.skip(x_prefix, valid, xy, plan)))
         return out
 
     def action_out(self, h: torch.Tensor, skip: torch.Tensor | None = None) -> dict:
@@ -273,19 +297,19 @@ class UniLACT(nn.Module):
         """Greedy latent decoding (or none), then the action chunk.
 
         -> arm (B, k, n_arm) normalised, gripper (B, k) logits, codes (B, N) when decoded."""
-        x, valid = self.prefix(rgb, texts)
+        x, valid, xy = self.prefix(rgb, texts)
         b = len(x)
         queries = self.action_queries.expand(b, -1, -1)
         hide = self.chunk if self.cfg.action_context != "all" else 0  # query rows that cannot see the prefix
         if not decode or self.latent is None:
-            skip = self.skip(x, valid)
+            skip = self.skip(x, valid, xy)
             return self.action_out(self._run(torch.cat([x, queries], 1), valid, None, hide)[:, -self.chunk :], skip)
         m = self.latent.primary
         bos, code = self.start_token(m), self.input_code(m)
         cache = KVCache() if use_cache else None  # None: full recompute each step (the benchmark's baseline)
         codes = self.generate_codes(x, valid, bos, code, m, cache)
         if self.cfg.action_context == "codes":  # act from o_t, the text and the plan's codes
-            skip = self.skip(x, valid, self.plan(codes, code))
+            skip = self.skip(x, valid, xy, self.plan(codes, code))
             return {**self.action_out(self.gpt(queries, causal=True), skip), "codes": codes}
         if cache is not None:  # the last latent + the action queries in one step
             n = self.latent.queries
@@ -293,7 +317,7 @@ class UniLACT(nn.Module):
         else:
             step = torch.cat([x, self.latent_tokens(bos, codes, code), queries], 1)
         h = self._run(step, valid, cache, hide)
-        return {**self.action_out(h[:, -self.chunk :], self.skip(x, valid)), "codes": codes}
+        return {**self.action_out(h[:, -self.chunk :], self.skip(x, valid, xy)), "codes": codes}
 
     def generate_codes(self, x, valid, bos: str, code: str, m: str, cache: KVCache | None) -> torch.Tensor:
         """Greedy decoding of the N latent codes after the prefix x (B, L, W) -> (B, N). With a
