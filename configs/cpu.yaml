@@ -23,6 +23,8 @@ policy:                   # docs/policy.md: each choice below and the run that d
   encoder: conv           # conv stem + spatial softmax: 16 keypoint tokens + 1 pooled token
   conv_channels: [16, 32, 32, 64]
   keypoints: 16
+  conv_first_kernel: 3    # a plain BC's 3 x 3 first conv, and PyTorch's fan-in init for the front end:
+  conv_init: fan_in       # under GPT-2's N(0, 0.02) its keypoint maps start flat (docs/policy.md)
   visual_pool: 0
   text_pool: true         # the instruction as one mean-pooled MiniLM token
   action_skip: true       # the action MLP reads o_t's tokens and the text directly (a plain BC's route)
@@ -30,7 +32,7 @@ policy:                   # docs/policy.md: each choice below and the run that d
   width: 128
   depth: 4
   heads: 4
-  mlp_hidden: 128
+  mlp_hidden: 512         # at 128 the action MLP underfits (a plain BC at 128 fails push)
   image_size: 64
   patch: 8
 pretrain:
