@@ -11,7 +11,7 @@ clipping, batch 64, lr 1e-3, 2,000 steps, shift 4. Variants of the model, each a
 first conv 3x3 like the BC's, not 5x5: `policy.conv_first_kernel`), `--init default` (the front end
 and visual projection at PyTorch's fan-in init instead of GPT-2's N(0, 0.02): `policy.conv_init=fan_in`;
 the fifth session's runs swapped the 3x3 conv in after construction: the same model, other random
-draws), `--head bc` (the core's front end's keypoints
+draws; both default to the old front end, 5 and gpt2, whatever the preset says), `--head bc` (the core's front end's keypoints
 straight into the BC's 2-layer ReLU MLP of width 512, no tokens, no transformer). Writes
 DIR/model.pt, DIR/eval/eval.json (50 push episodes, eval seed 0) and prints the train / held-out
 arm L1 (scripts/arm_error.py's measure).
