@@ -82,6 +82,8 @@ lam_train:
   seed: 0
   precision: fp32
   compile: false
+  demos_per_task: null
+  tasks: null
 policy:
   text_encoder: minilm
   text_dir: null
@@ -101,6 +103,8 @@ policy:
   - 32
   - 64
   keypoints: 16
+  conv_first_kernel: 3
+  conv_init: fan_in
   width: 128
   depth: 4
   heads: 4
@@ -114,9 +118,10 @@ policy:
   - u
   latent_mask_prob: 0.5
   action_skip: true
+  skip_input: tokens
   action_context: latents
   plan_source: labels
-  mlp_hidden: 128
+  mlp_hidden: 512
   gripper_dim: -1
   arm_weight: 1.0
   gripper_weight: 0.1
@@ -136,6 +141,8 @@ pretrain:
   seed: 0
   precision: fp32
   compile: false
+  demos_per_task: null
+  tasks: null
 finetune:
   steps: 3000
   batch_size: 32
@@ -151,6 +158,8 @@ finetune:
   seed: 0
   precision: fp32
   compile: false
+  demos_per_task: null
+  tasks: null
 eval:
   tasks:
   - mt10
@@ -166,3 +175,20 @@ eval:
   baselines:
   - rgb
   - none
+  - none-ft
+study:
+  pool_episodes_per_task: 100
+  demo_fraction: 0.5
+  variants:
+  - unilact
+  - rgb
+  - none
+  - none-ft
+  budgets:
+  - 10
+  - all
+  seeds: 3
+  episodes_per_task: 50
+  n_boot: 10000
+  boot_seed: 0
+  background_eval: true
