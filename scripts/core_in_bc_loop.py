@@ -54,7 +54,7 @@ class BCHead(nn.Module):
 
     def forward(self, rgb, texts, *_):
         x = rgb.float() / 255.0
-        xy = self.enc.softmax(self.enc.to_maps(self.enc.stem((x - 0.5) / 0.5))).flatten(1)
+        xy = self.enc.softmax(self.enc.to_maps(self.enc.features(x))).flatten(1)
         out = self.mlp(xy).view(-1, self.chunk, self.action_dim)
         return {"arm": out[..., :-1], "gripper": out[..., -1]}
 

@@ -24,7 +24,7 @@ from unilact.models.policy import UniLACT
 def spread(model: UniLACT, rgb: torch.Tensor) -> tuple[float, float]:
     """(logit std, mean keypoint (x, y) std over frames) of the front end on rgb (B, 3, S, S) in [0, 1]."""
     enc = model.image
-    logits = enc.to_maps(enc.stem((rgb - 0.5) / 0.5))  # (B, K, h, w)
+    logits = enc.to_maps(enc.features(rgb))  # (B, K, h, w)
     xy = enc.softmax(logits)  # (B, K, 2)
     return logits.std().item(), xy.std(0).mean().item()
 

@@ -26,8 +26,7 @@ def test_keypoint_tokens_follow_a_small_object():
     frames[0, :, 4:6, 4:6] = 1.0  # a 2x2 px dot, top left
     frames[1, :, 24:26, 20:22] = 1.0  # the same dot elsewhere
     with torch.no_grad():
-        tokens = enc(frames)
-        xy = enc.softmax(enc.to_maps(enc.stem((frames - 0.5) / 0.5)))
+        tokens, xy = enc(frames, with_xy=True)
     assert tokens.shape == (2, 5, 16)  # 4 keypoints + 1 pooled token
     assert (xy[0] - xy[1]).abs().max() > 0.05  # a 2-pixel object moves the keypoints
     assert not torch.allclose(tokens[0, :4], tokens[1, :4])

@@ -145,11 +145,16 @@ class ConvKeypoints(nn.Module):
         self.kp_bias = nn.Parameter(torch.zeros(keypoints, width))
         self.pool_proj = nn.Linear(c_in, width)
 
-    def forward(self, x: torch.Tensor, with_xy: bool = False):
-        """-> tokens (B, K + 1, width) [, the raw keypoints (B, K, 2) with `with_xy`]."""
+    def features(self, x: torch.Tensor) -> torch.Tensor:
+        """(B, 3, S', S') in [0, 1] -> the stem's feature maps (B, C, S/4, S/4); to_maps of them are
+        the keypoint maps' logits."""
         if x.shape[-1] != self.image_size:
             x = F.interpolate(x, size=(self.image_size, self.image_size), mode="bilinear", align_corners=False)
-        f = self.stem((x - 0.5) / 0.5)  # (B, C, S/4, S/4)
+        return self.stem((x - 0.5) / 0.5)
+
+    def forward(self, x: torch.Tensor, with_xy: bool = False):
+        """-> tokens (B, K + 1, width) [, the raw keypoints (B, K, 2) with `with_xy`]."""
+        f = self.features(x)  # (B, C, S/4, S/4)
         xy = self.softmax(self.to_maps(f))  # (B, K, 2)
         kp = torch.einsum("bkc,kcw->bkw", xy, self.kp_proj) + self.kp_bias  # (B, K, width)
         pooled = self.pool_proj(f.mean((2, 3)))[:, None]  # (B, 1, width)
