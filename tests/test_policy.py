@@ -128,6 +128,25 @@ def test_action_context_latents_hides_the_prefix_from_the_action_queries(text_di
         tiny_policy_cfg(text_dir, action_context="latents")
 
 
+@pytest.mark.parametrize("context", ["latents", "codes"])
+def test_no_latent_queries_alone_equal_the_full_masked_pass(text_dir, context):
+    # a no-latent policy runs only its action queries through the transformer; that must be the
+    # masked pass over [prefix | queries] (text, o_t hidden from the queries, causal among them)
+    model = tiny_model(text_dir, spec=None, targets=(), action_skip=True, action_context=context)
+    rgb, texts, _ = inputs()
+    x, valid, xy = model.prefix(rgb, texts)
+    queries = model.action_queries.expand(3, -1, -1)
+    full = model._run(torch.cat([x, queries], 1), valid, None, hide_prefix=model.chunk)[:, -model.chunk :]
+    ref = model.action_out(full, model.skip(x, valid, xy))
+    for out in (model(rgb, texts, None, None, True), model.generate(rgb, texts)):
+        torch.testing.assert_close(out["arm"], ref["arm"], rtol=1e-5, atol=1e-6)
+        torch.testing.assert_close(out["gripper"], ref["gripper"], rtol=1e-5, atol=1e-6)
+    with torch.no_grad():
+        model.action_queries[:, 0] += 1.0  # the first query is seen by every later one (causal)
+    moved = model(rgb, texts, None, None, True)["arm"]
+    assert not torch.allclose(moved[:, 1:], ref["arm"][:, 1:])
+
+
 @pytest.mark.parametrize("source", ["labels", "predicted"])
 def test_plan_codes_come_from_the_labels_or_the_gpts_own_predictions(text_dir, source):
     model = tiny_model(text_dir, action_skip=True, action_context="codes", plan_source=source)

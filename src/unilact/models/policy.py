@@ -236,6 +236,8 @@ class UniLACT(nn.Module):
         -> logits {target: (B, N, K)}, arm (B, k, n_arm) normalised, gripper (B, k) logits."""
         x, valid, xy = self.prefix(rgb, texts, feats)
         b, n_prefix = x.shape[:2]
+        if target is None and with_actions and self.queries_alone:
+            return self.action_out(self.queries_only(b), self.skip(x, valid, xy))
         parts, n_lat, plan = [x], 0, None
         if target is not None:
             n = self.latent.queries
@@ -279,6 +281,18 @@ class UniLACT(nn.Module):
             out.update(self.action_out(h[:, -self.chunk :], self.skip(x_prefix, valid, xy, plan)))
         return out
 
+    @property
+    def queries_alone(self) -> bool:
+        """Without a latent segment, action queries that cannot see the prefix (action_context
+        latents / codes) attend to each other only: their outputs do not depend on the input."""
+        return self.cfg.action_context != "all"
+
+    def queries_only(self, b: int) -> torch.Tensor:
+        """The action queries' outputs (B, k, W) when nothing but themselves is visible to them:
+        the same as the full masked pass over [prefix | queries], without the prefix's tokens in
+        the transformer (a no-latent training step 1.6x faster on this CPU; benchmarks/bench_queries_alone.py)."""
+        return self.gpt(self.action_queries.expand(b, -1, -1), causal=True)
+
     def action_out(self, h: torch.Tensor, skip: torch.Tensor | None = None) -> dict:
         """(B, k, W) action-query outputs [+ (B, h) skip features] -> arm (B, k, n_arm) normalised,
         gripper (B, k) logits."""
@@ -303,6 +317,8 @@ class UniLACT(nn.Module):
         hide = self.chunk if self.cfg.action_context != "all" else 0  # query rows that cannot see the prefix
         if not decode or self.latent is None:
             skip = self.skip(x, valid, xy)
+            if self.queries_alone:
+                return self.action_out(self.queries_only(b), skip)
             return self.action_out(self._run(torch.cat([x, queries], 1), valid, None, hide)[:, -self.chunk :], skip)
         m = self.latent.primary
         bos, code = self.start_token(m), self.input_code(m)
