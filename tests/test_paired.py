@@ -88,7 +88,7 @@ def test_paired_difference_needs_the_same_layouts():
 def test_pipeline_report_gives_paired_differences(tmp_path):
     from unilact.pipeline import write_pipeline_report
 
-    cfg = load_config("smoke")  # seen: reach-v3; unseen: drawer-close-v3
+    cfg = load_config("smoke", ["eval.baselines=[rgb,none,none-ft]"])  # seen: reach-v3; unseen: drawer-close-v3
     rng = np.random.default_rng(0)
     for name, p in (("unilact", 0.9), ("rgb", 0.5), ("none", 0.5), ("none-ft", 0.3)):
         r = result({t: list(rng.random(20) < p) for t in ("reach-v3", "drawer-close-v3")}, {"reach-v3"})
@@ -119,12 +119,13 @@ def test_every_policy_of_a_comparison_is_evaluated_on_the_same_layouts(tmp_path,
                         calls.append((run, cfg.eval, episodes)))  # fmt: skip
     cfg = load_config("smoke", ["eval.pipeline_episodes=3"])
     for p in (pipeline.build_pipeline(tmp_path / "p", cfg, progress=False),
+              pipeline.build_pipeline(tmp_path / "p", cfg, progress=False, lane="baselines"),
               ablate.build_ablation(tmp_path / "a", cfg, seeds=2, tables=["modality"], dataset=tmp_path / "d",
                                     progress=False)):  # fmt: skip
         for name, fn in p.stages:
             if name.startswith("eval-"):
                 fn()
-    assert len(calls) == 4 + 6 * 2 and len({(repr(ev), n) for _, ev, n in calls}) == 1 and calls[0][2] == 3
+    assert len(calls) == 1 + 2 + 6 * 2 and len({(repr(ev), n) for _, ev, n in calls}) == 1 and calls[0][2] == 3
 
 
 def test_two_policies_run_the_same_layout_seeds(tmp_path):

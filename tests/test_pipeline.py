@@ -108,13 +108,30 @@ def test_an_interrupted_run_stops_its_background_stage(tmp_path):
     assert not flag.exists() and not (tmp_path / "run" / ".done" / "eval.json").exists()
 
 
+def variant_stages(variant: str) -> list[str]:
+    return [f"{s}-{variant}" for s in ("train-lam", "label", "pretrain", "finetune", "eval")]
+
+
 def test_default_pipeline_has_every_stage_and_the_baselines(tmp_path):
-    names = [n for n, _ in build_pipeline(tmp_path, load_config("cpu"), progress=False).stages]
-    assert names[0] == "collect" and names[-1] == "report"
-    for variant in ("unilact", "rgb"):
-        assert [f"train-lam-{variant}", f"label-{variant}", f"pretrain-{variant}", f"finetune-{variant}",
-                f"eval-{variant}"] == [n for n in names if n.endswith(f"-{variant}")]  # fmt: skip
-    assert names[-5:-1] == ["finetune-none", "eval-none", "finetune-none-ft", "eval-none-ft"]
+    cfg = load_config("cpu", ["eval.pipeline_parallel=false", "eval.baselines=[rgb,none,none-ft]"])
+    names = [n for n, _ in build_pipeline(tmp_path, cfg, progress=False).stages]
+    assert names == ["collect", *variant_stages("unilact"), *variant_stages("rgb"), "finetune-none", "eval-none",
+                     "finetune-none-ft", "eval-none-ft", "report"]  # fmt: skip
+
+
+def test_parallel_pipeline_runs_the_baselines_as_one_background_lane(tmp_path):
+    cfg = load_config("cpu", ["eval.baselines=[rgb,none,none-ft]"])
+    p = build_pipeline(tmp_path, cfg, progress=False)
+    assert [n for n, _ in p.stages] == ["collect", "cache", "baselines", *variant_stages("unilact"), "report"]
+    assert list(p.background) == ["baselines"] and "report" in p.barriers  # the report waits for the lane
+    cmd = dict(p.stages)["baselines"]()
+    assert cmd[-5:] == ["--preset", str(tmp_path / "config.yaml"), "--lane", "baselines", "--quiet"]
+    lane = build_pipeline(tmp_path, cfg, progress=False, lane="baselines")
+    assert lane.status_path.name == "pipeline-baselines.json"  # never the main process's status file
+    assert [n for n, _ in lane.stages] == [*variant_stages("rgb"), "finetune-none", "eval-none",
+                                           "finetune-none-ft", "eval-none-ft"]  # fmt: skip
+    with pytest.raises(ConfigError, match="lane"):
+        build_pipeline(tmp_path, cfg, progress=False, lane="rgb")
 
 
 # ---------------------------------------------------------------- the evaluation protocol of a policy
@@ -198,16 +215,32 @@ def test_the_no_latent_baseline_gets_the_same_total_optimiser_steps(tmp_path, mo
     from unilact import ablate, pipeline
     from unilact.train import stage3
 
-    cfg = load_config("smoke", ["pretrain.steps=30", "finetune.steps=20"])
+    cfg = load_config("smoke", ["pretrain.steps=30", "finetune.steps=20", "eval.baselines=[rgb,none,none-ft]"])
     steps = {}
-    for build in (lambda: pipeline.build_pipeline(tmp_path / "p", cfg, progress=False),
+    for build in (lambda: pipeline.build_pipeline(tmp_path / "p", cfg, progress=False).stages,
+                  lambda: pipeline.build_pipeline(tmp_path / "p", cfg, progress=False, lane="baselines").stages,
                   lambda: ablate.build_ablation(tmp_path / "a", cfg, tables=["modality"], dataset=tmp_path / "d",
-                                                progress=False)):  # fmt: skip
+                                                progress=False).stages):  # fmt: skip
         monkeypatch.setattr(stage3, "finetune", lambda data, out, c, **kw: steps.__setitem__(str(out), c.finetune.steps))
-        for name, fn in build().stages:
+        for name, fn in build():
             if name.startswith("finetune-"):
                 fn()
     assert steps[str(tmp_path / "p" / "finetune-none")] == 50 and steps[str(tmp_path / "p" / "finetune-unilact")] == 20
     assert steps[str(tmp_path / "p" / "finetune-none-ft")] == 20  # the no-latent row at the same action steps
     assert steps[str(tmp_path / "a" / "runs" / "none-s0" / "finetune")] == 50
     assert steps[str(tmp_path / "a" / "runs" / "rgb-s0" / "finetune")] == 20
+
+
+def test_stage_times_of_both_processes_and_the_wall_span(tmp_path):
+    from unilact.pipeline import stage_seconds, wall_minutes
+
+    for name, stages in (("pipeline.json", {"collect": 60, "baselines": 600, "train-lam-unilact": 300}),
+                         ("pipeline-baselines.json", {"train-lam-rgb": 240, "finetune-none": 120})):  # fmt: skip
+        (tmp_path / name).write_text(json.dumps({"stages": {k: {"state": "done", "seconds": v} for k, v in stages.items()}}))
+    procs = stage_seconds(tmp_path)
+    assert procs == {"main": {"collect": 60, "train-lam-unilact": 300}, "baselines": {"train-lam-rgb": 240,
+                                                                                      "finetune-none": 120}}  # fmt: skip
+    (tmp_path / ".done").mkdir()
+    for name, seconds, finished in (("collect", 60, 1060), ("baselines", 600, 1700), ("train-lam-unilact", 300, 1400)):
+        (tmp_path / ".done" / f"{name}.json").write_text(json.dumps({"seconds": seconds, "finished": finished}))
+    assert wall_minutes(tmp_path) == (1700 - 1000) / 60  # overlapping stages count once

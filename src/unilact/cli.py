@@ -253,8 +253,14 @@ def cmd_pipeline(args) -> int:
     from unilact.pipeline import build_pipeline
 
     cfg = _load(args, {"eval.pipeline_episodes": args.episodes})
-    build_pipeline(args.out, cfg, progress=not args.quiet).run()
-    print(f"{args.out}: every stage done; report {args.out}/report.md")
+    p = build_pipeline(args.out, cfg, progress=not args.quiet, lane=args.lane)
+    if args.lane is None and any(name in p.background for name, _ in p.stages) and "OMP_NUM_THREADS" not in os.environ:
+        import torch  # leave a core to the baselines' process (one torch thread) beside these stages
+
+        torch.set_num_threads(max(1, (os.cpu_count() or 2) - 1))
+    p.run()
+    print(f"{args.out}: the {args.lane} lane's stages done" if args.lane else
+          f"{args.out}: every stage done; report {args.out}/report.md")  # fmt: skip
     return 0
 
 
@@ -445,6 +451,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--episodes", type=int, help="evaluation episodes per task (eval.pipeline_episodes; "
                    "default: eval.episodes)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.add_argument("--lane", help=argparse.SUPPRESS)  # the baselines' process of eval.pipeline_parallel
     _add_config_args(p)
     p.set_defaults(func=cmd_pipeline)
 

@@ -498,6 +498,9 @@ class EvalConfig:
     optimiser steps) and `none-ft` (the same for finetune.steps only: the same action-supervised
     steps as the pretrained variants). Both `none` rows because the held-out action error is still
     falling at these budgets, so either choice alone favours one side (docs/policy.md).
+    pipeline_parallel (pipeline only): the baselines' stages run in a second process (one torch
+    thread) beside UniLACT's own, the foreground on the other cores; on 2 cores two 1-thread
+    trainings do ~1.5x the work of one 2-thread training (docs/results/README.md).
     """
 
     tasks: list[str] = field(default_factory=lambda: ["mt10"])
@@ -511,6 +514,7 @@ class EvalConfig:
     decode: bool = True
     seed: int = 0
     baselines: list[str] = field(default_factory=lambda: ["rgb", "none", "none-ft"])
+    pipeline_parallel: bool = True
 
     @property
     def comparison_episodes(self) -> int:

@@ -7,6 +7,10 @@ LAM through the same stages 2-3; `none`: fine-tuned from scratch without latents
 writes `DIR/.done/<stage>.json` when it has finished; a stage with that marker is skipped, and a
 stage that was interrupted resumes from its own checkpoint. `DIR/pipeline.json` says which stage
 runs now and how long each took.
+
+With `eval.pipeline_parallel` the baselines' stages are one background stage, `baselines`: a
+second `unilact pipeline --lane baselines` process (one torch thread, log in DIR/logs/) that runs
+them with their own markers beside UniLACT's stages, its status in `DIR/pipeline-baselines.json`.
 """
 
 from __future__ import annotations
@@ -17,6 +21,7 @@ import logging
 import os
 import signal
 import subprocess
+import sys
 import threading
 import time
 from collections.abc import Callable
@@ -55,9 +60,9 @@ def _raise_exit(signum, frame):
 
 
 class Pipeline:
-    def __init__(self, out: str | Path, cfg: Config, progress: bool = True):
+    def __init__(self, out: str | Path, cfg: Config, progress: bool = True, status: str = "pipeline.json"):
         self.out, self.cfg, self.progress = Path(out), cfg, progress
-        self.status_path = self.out / "pipeline.json"
+        self.status_path = self.out / status
         self.status = json.loads(self.status_path.read_text()) if self.status_path.is_file() else {"stages": {}}
         self.stages: list[tuple[str, Callable[[], object]]] = []
         self.background: dict[str, Callable[[], object] | None] = {}  # stage -> what runs once its process succeeded
@@ -251,39 +256,85 @@ def no_latent_cfg(cfg: Config) -> Config:
     return dataclasses.replace(cfg, finetune=dataclasses.replace(cfg.finetune, steps=steps))
 
 
-def build_pipeline(out: str | Path, cfg: Config, progress: bool = True) -> Pipeline:
+LANE = "baselines"  # the second process of a parallel pipeline: the baselines' stages
+
+
+def build_pipeline(out: str | Path, cfg: Config, progress: bool = True, lane: str | None = None) -> Pipeline:
+    """The stages of `unilact pipeline`; lane=LANE: only the baselines' (the background process)."""
+    from unilact.data.cache import build_cache
     from unilact.sim.collect import collect
+
+    out = Path(out)
+    if lane not in (None, LANE):
+        raise ConfigError(f"pipeline lane {lane!r}: the only lane is {LANE!r}")
+    if lane == LANE:
+        p = Pipeline(out, cfg, progress, status=f"pipeline-{LANE}.json")
+        add_variant_stages(p, out, cfg, [b for b in cfg.eval.baselines if b == "rgb"], nones=True)
+        return p
+    p = Pipeline(out, cfg, progress)
+    parallel = cfg.eval.pipeline_parallel and bool(cfg.eval.baselines)
+    p.add("collect", lambda: collect(cfg.collect, out / "data", resume=True, progress=progress))
+    if parallel:  # the cache first: both processes read it (each writes only its own label set)
+        p.add("cache", lambda: build_cache(out / "data", None, cfg.data, progress=progress))
+        p.add_background(LANE, lambda: lane_command(out))
+    add_variant_stages(p, out, cfg, ["unilact"], nones=False)
+    if not parallel:
+        add_variant_stages(p, out, cfg, [b for b in cfg.eval.baselines if b == "rgb"], nones=True)
+    p.add("report", lambda: write_pipeline_report(out, cfg), wait=True)
+    return p
+
+
+def add_variant_stages(p: Pipeline, out: Path, cfg: Config, latent_variants: list[str], nones: bool) -> None:
+    """train-lam / label / pretrain / finetune / eval for each of `latent_variants` (`unilact`: the
+    preset's lam.mode, `rgb`: RGB-only), then, with `nones`, the no-latent baselines of eval.baselines."""
     from unilact.train.stage1 import ensure_labels, train_lam
     from unilact.train.stage2 import pretrain
     from unilact.train.stage3 import finetune
 
-    out = Path(out)
-    data, p = out / "data", Pipeline(out, cfg, progress)
-    ev = cfg.eval
+    data, ev, progress = out / "data", cfg.eval, p.progress
 
     def run_eval(policy_dir: Path, name: str):
         evaluate_stage(policy_dir, out / name, cfg, progress, episodes=ev.comparison_episodes)
 
-    p.add("collect", lambda: collect(cfg.collect, data, resume=True, progress=progress))
-    variants = [("unilact", cfg.lam.mode)] + [(b, "rgb") for b in ev.baselines if b == "rgb"]
-    for name, mode in variants:
-        lam_cfg = with_lam_mode(cfg, mode)
+    for name in latent_variants:
+        lam_cfg = with_lam_mode(cfg, cfg.lam.mode if name == "unilact" else name)
         lam, pre, ft = out / f"lam-{name}", out / f"pretrain-{name}", out / f"finetune-{name}"
         p.add(f"train-lam-{name}", lambda c=lam_cfg, r=lam: train_lam(data, r, c, progress=progress))
         p.add(f"label-{name}", lambda r=lam: ensure_labels(r, data, progress=progress))
         p.add(f"pretrain-{name}", lambda r=lam, o=pre: pretrain(r, data, o, cfg, progress=progress))
         p.add(f"finetune-{name}", lambda i=pre, o=ft: finetune(data, o, cfg, init=i, progress=progress))
         p.add(f"eval-{name}", lambda o=ft, n=name: run_eval(o, f"eval-{n}"))
-    if "none" in ev.baselines:
+    if nones and "none" in ev.baselines:
         ft = out / "finetune-none"
         p.add("finetune-none", lambda: finetune(data, ft, no_latent_cfg(cfg), progress=progress))
         p.add("eval-none", lambda: run_eval(ft, "eval-none"))
-    if "none-ft" in ev.baselines:  # the same action-supervised steps as the pretrained variants
+    if nones and "none-ft" in ev.baselines:  # the same action-supervised steps as the pretrained variants
         ft_short = out / "finetune-none-ft"
         p.add("finetune-none-ft", lambda: finetune(data, ft_short, cfg, progress=progress))
         p.add("eval-none-ft", lambda: run_eval(ft_short, "eval-none-ft"))
-    p.add("report", lambda: write_pipeline_report(out, cfg))
-    return p
+
+
+def lane_command(out: Path) -> list[str]:
+    """The background process of a parallel pipeline: the same run's config, the baselines' lane."""
+    return [sys.executable, "-m", "unilact.cli", "pipeline", "--out", str(out), "--preset", str(out / "config.yaml"),
+            "--lane", LANE, "--quiet"]  # fmt: skip
+
+
+def wall_minutes(out: Path) -> float:
+    """Minutes from the first finished stage's start to the last one's end (DIR/.done markers)."""
+    marks = [json.loads(m.read_text()) for m in (out / ".done").glob("*.json")]
+    return (max(m["finished"] for m in marks) - min(m["finished"] - m["seconds"] for m in marks)) / 60 if marks else 0.0
+
+
+def stage_seconds(out: Path) -> dict[str, dict[str, float]]:
+    """{process: {stage: seconds}} of a pipeline run: `main`, and `baselines` when it ran in parallel."""
+    found = {}
+    for proc, name in (("main", "pipeline.json"), (LANE, f"pipeline-{LANE}.json")):
+        path = out / name
+        if path.is_file():
+            stages = json.loads(path.read_text())["stages"]
+            found[proc] = {k: v.get("seconds", 0) for k, v in stages.items() if k not in ("report", LANE)}
+    return found
 
 
 def write_pipeline_report(out: Path, cfg: Config) -> Path:
@@ -291,14 +342,19 @@ def write_pipeline_report(out: Path, cfg: Config) -> Path:
     from unilact.eval.rollout import write_eval_markdown
     from unilact.sim.metaworld import resolve_tasks
 
-    status = json.loads((out / "pipeline.json").read_text())
     tasks = resolve_tasks(cfg.collect.tasks)
     seen = [t for t in tasks if t in cfg.collect.seen_tasks]
     unseen = [t for t in tasks if t not in seen]
-    seconds = {k: v.get("seconds", 0) for k, v in status["stages"].items()}
+    procs = stage_seconds(out)
+    if LANE in procs:
+        main, lane = (sum(procs[k].values()) / 60 for k in ("main", LANE))
+        timing = (f"{wall_minutes(out):.1f} min from the first stage's start to the last one's end; the stages took "
+                  f"{main:.1f} min in the main process and {lane:.1f} min in the baselines' process beside it "
+                  "(`eval.pipeline_parallel`, one torch thread).")  # fmt: skip
+    else:
+        timing = f"{sum(procs.get('main', {}).values()) / 60:.1f} min in total."
     lines = ["# UniLACT pipeline report", "",
-             f"Preset values: see `config.yaml`. Wall time of the stages on this machine: "
-             f"{sum(seconds.values()) / 60:.1f} min in total.", "",
+             f"Preset values: see `config.yaml`. Wall time of the stages on this machine: {timing}", "",
              "## Protocol", "",
              f"- Seen tasks (action-labelled demos for fine-tuning): {', '.join(seen) or 'none'}.",
              f"- Unseen tasks (action-free video only): {', '.join(unseen) or 'none'}.",
@@ -337,8 +393,8 @@ def write_pipeline_report(out: Path, cfg: Config) -> Path:
     for name in ("none", "none-ft"):
         if (out / f"finetune-{name}/report.md").is_file():
             lines.append(f"- [finetune-{name}/report.md](finetune-{name}/report.md)")
-    lines += ["", "## Stage times (min)", "", "| stage | minutes |", "|---|---|"]
-    lines += [f"| {k} | {v / 60:.1f} |" for k, v in seconds.items()]
+    lines += ["", "## Stage times (min)", "", "| stage | process | minutes |", "|---|---|---|"]
+    lines += [f"| {k} | {proc} | {v / 60:.1f} |" for proc, stages in procs.items() for k, v in stages.items()]
     path = out / "report.md"
     write_text_atomic(path, "\n".join(lines) + "\n")
     return path
