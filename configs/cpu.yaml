@@ -44,12 +44,15 @@ pretrain:
 finetune:
   steps: 3000             # the `none` baseline trains pretrain + finetune = 4,000 steps
   batch_size: 32
-  lr: 5.0e-4
+  lr: 1.0e-3              # 5e-4 before: +2.6 / +5.1 points on seven tasks at 50 episodes (docs/policy.md)
   eval_every: 500
   ckpt_every: 500
 eval:
   num_envs: 5             # 5 episodes of a task in lockstep, one batched policy call per re-plan
   pipeline_episodes: 10   # `unilact pipeline` evaluates 10 per task to fit its hour; `unilact eval` uses eval.episodes = 50
+  baselines: [rgb, none]  # `none` trains pretrain + finetune steps, the pretrained variants' total; `none-ft`
+                          # (finetune steps only) is left out to fit the hour (docs/results/README.md)
+  pipeline_parallel: true # the baselines in a second 1-thread process beside UniLACT's stages
 study:                    # `unilact study` (docs/study.md): its own dataset, 3 seeds x 2 budgets x 4 variants
   pool_episodes_per_task: 100   # video is cheap: 100 episodes of every MT10 task
   demo_fraction: 0.5            # 50 demos per seen task, 42 after the 15% hold-out; unseen tasks video only
