@@ -107,6 +107,9 @@ def test_pipeline_report_gives_paired_differences(tmp_path):
         f"| RGB-only latents (Moto-style) − no latent pretraining ({ft} steps)"]  # fmt: skip
     a, b = (json.loads((tmp_path / f"eval-{n}" / "eval.json").read_text()) for n in ("unilact", "none"))
     assert format_difference(paired_difference(a, b, seen=True)) in rows[1]
+    assert f"as `none-ft`, {ft}" in text
+    text = write_pipeline_report(tmp_path, load_config("smoke", ["eval.baselines=[rgb,none]"])).read_text()
+    assert "none-ft" not in text  # a row the config does not train is neither shown nor described
 
 
 def test_every_policy_of_a_comparison_is_evaluated_on_the_same_layouts(tmp_path, monkeypatch):

@@ -244,3 +244,24 @@ def test_stage_times_of_both_processes_and_the_wall_span(tmp_path):
     for name, seconds, finished in (("collect", 60, 1060), ("baselines", 600, 1700), ("train-lam-unilact", 300, 1400)):
         (tmp_path / ".done" / f"{name}.json").write_text(json.dumps({"seconds": seconds, "finished": finished}))
     assert wall_minutes(tmp_path) == (1700 - 1000) / 60  # overlapping stages count once
+
+
+def test_the_foreground_leaves_a_core_to_a_background_stage_and_takes_it_back(tmp_path, monkeypatch):
+    import os
+
+    import torch
+
+    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
+    monkeypatch.setattr(os, "cpu_count", lambda: 3)
+    before, seen = torch.get_num_threads(), []
+    torch.set_num_threads(3)
+    try:
+        p = Pipeline(tmp_path / "run", load_config("smoke"), progress=False)
+        p.add("first", lambda: seen.append(torch.get_num_threads()))
+        p.add_background("bg", lambda: _write_after(tmp_path / "bg.txt", 1.0))
+        p.add("beside", lambda: seen.append(torch.get_num_threads()))
+        p.add("after", lambda: seen.append(torch.get_num_threads()), wait=True)
+        p.run()
+        assert seen == [3, 2, 3]
+    finally:
+        torch.set_num_threads(before)

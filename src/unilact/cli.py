@@ -254,11 +254,7 @@ def cmd_pipeline(args) -> int:
 
     cfg = _load(args, {"eval.pipeline_episodes": args.episodes})
     p = build_pipeline(args.out, cfg, progress=not args.quiet, lane=args.lane)
-    if args.lane is None and any(name in p.background for name, _ in p.stages) and "OMP_NUM_THREADS" not in os.environ:
-        import torch  # leave a core to the baselines' process (one torch thread) beside these stages
-
-        torch.set_num_threads(max(1, (os.cpu_count() or 2) - 1))
-    p.run()
+    p.run()  # while the baselines' lane runs beside it, this process leaves it a core (Pipeline._share_cores)
     print(f"{args.out}: the {args.lane} lane's stages done" if args.lane else
           f"{args.out}: every stage done; report {args.out}/report.md")  # fmt: skip
     return 0

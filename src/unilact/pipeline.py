@@ -68,6 +68,7 @@ class Pipeline:
         self.background: dict[str, Callable[[], object] | None] = {}  # stage -> what runs once its process succeeded
         self.barriers: set[str] = set()
         self._job: _Job | None = None
+        self._threads: int | None = None  # this process's torch threads before a background stage started
 
     def add(self, name: str, fn: Callable[[], object], wait: bool = False) -> None:
         """A stage; `wait`: it starts only once every background stage before it has finished."""
@@ -120,6 +121,7 @@ class Pipeline:
                 self._job.proc.terminate()
                 self._job.proc.wait()
                 self._job = None
+                self._share_cores(False)
             if main:
                 signal.signal(signal.SIGTERM, previous)
         return self.status
@@ -140,6 +142,7 @@ class Pipeline:
         self._job = _Job(name, head, proc, log_path, time.perf_counter())
         self._job.watcher = threading.Thread(target=self._job.watch, daemon=True)
         self._job.watcher.start()
+        self._share_cores(True)
         self._set(name, {"state": "running", "started": time.time(), "background": True, "log": str(log_path)})
         print(f"{head} ... (in the background, log {log_path})", flush=True)
 
@@ -151,6 +154,7 @@ class Pipeline:
         rc = job.proc.wait()
         job.watcher.join()
         self._job = None
+        self._share_cores(False)
         if rc != 0:
             self._set(job.name, {"state": "failed", "returncode": rc, "log": str(job.log)})
             tail = job.log.read_text(errors="replace").strip().splitlines()[-5:]
@@ -163,6 +167,20 @@ class Pipeline:
         if then is not None:
             then()
         self._finish(job.name, job.head, seconds, job.ended_wall)
+
+    def _share_cores(self, background: bool) -> None:
+        """While a background stage runs (one torch thread), this process leaves it a core; the
+        stages before and after it use them all. An OMP_NUM_THREADS the user set is kept."""
+        if "OMP_NUM_THREADS" in os.environ:
+            return
+        import torch
+
+        if background:
+            self._threads = torch.get_num_threads()
+            torch.set_num_threads(max(1, min(self._threads, (os.cpu_count() or 2) - 1)))
+        elif self._threads is not None:
+            torch.set_num_threads(self._threads)
+            self._threads = None
 
     def _set(self, name: str, value: dict) -> None:
         self.status["stages"][name] = value
@@ -363,8 +381,9 @@ def write_pipeline_report(out: Path, cfg: Config) -> Path:
              f"{cfg.data.holdout:.0%} of each task's demo and video episodes are held out of every stage.",
              f"- Optimiser steps: {cfg.pretrain.steps} of latent pretraining + {cfg.finetune.steps} of fine-tuning "
              f"for the pretrained variants; {cfg.pretrain.steps + cfg.finetune.steps} of fine-tuning for the "
-             f"no-latent baseline (the same total) and, as `none-ft`, {cfg.finetune.steps} (the same action "
-             "steps); every variant fine-tunes on the same frames.",
+             "no-latent baseline (the same total)"
+             + (f" and, as `none-ft`, {cfg.finetune.steps} (the same action steps)" if "none-ft" in cfg.eval.baselines
+                else "") + "; every variant fine-tunes on the same frames.",
              f"- Evaluation: {_episodes_note(cfg)} on layout seeds disjoint from collection, the same layouts "
              f"for every policy (paired), {cfg.eval.max_steps}-step limit, success = the env's success flag; "
              f"instructions: {cfg.eval.instructions}.",
