@@ -147,7 +147,7 @@ finetune:
   steps: 3000
   batch_size: 32
   grad_accum: 1
-  lr: 0.0005
+  lr: 0.001
   weight_decay: 0.0001
   warmup_steps: 100
   min_lr_ratio: 0.1
@@ -175,7 +175,7 @@ eval:
   baselines:
   - rgb
   - none
-  - none-ft
+  pipeline_parallel: true
 study:
   pool_episodes_per_task: 100
   demo_fraction: 0.5
