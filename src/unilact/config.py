@@ -499,8 +499,9 @@ class EvalConfig:
     steps as the pretrained variants). Both `none` rows because the held-out action error is still
     falling at these budgets, so either choice alone favours one side (docs/policy.md).
     pipeline_parallel (pipeline only): the baselines' stages run in a second process (one torch
-    thread) beside UniLACT's own, the foreground on the other cores; on 2 cores two 1-thread
-    trainings do ~1.5x the work of one 2-thread training (docs/results/README.md).
+    thread) beside UniLACT's own, the foreground on the other cores. On 2 cores this gains on the
+    policy stages (two 1-thread fine-tunings do ~1.4x the work of one 2-thread one) but not on the
+    LAM trainings, which use both threads fully (docs/results/README.md).
     """
 
     tasks: list[str] = field(default_factory=lambda: ["mt10"])

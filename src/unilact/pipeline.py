@@ -285,9 +285,10 @@ def build_pipeline(out: str | Path, cfg: Config, progress: bool = True, lane: st
     out = Path(out)
     if lane not in (None, LANE):
         raise ConfigError(f"pipeline lane {lane!r}: the only lane is {LANE!r}")
+    latent_baselines = [b for b in cfg.eval.baselines if b == "rgb"]
     if lane == LANE:
         p = Pipeline(out, cfg, progress, status=f"pipeline-{LANE}.json")
-        add_variant_stages(p, out, cfg, [b for b in cfg.eval.baselines if b == "rgb"], nones=True)
+        add_variant_stages(p, out, cfg, latent_baselines, nones=True)
         return p
     p = Pipeline(out, cfg, progress)
     parallel = cfg.eval.pipeline_parallel and bool(cfg.eval.baselines)
@@ -297,7 +298,7 @@ def build_pipeline(out: str | Path, cfg: Config, progress: bool = True, lane: st
         p.add_background(LANE, lambda: lane_command(out))
     add_variant_stages(p, out, cfg, ["unilact"], nones=False)
     if not parallel:
-        add_variant_stages(p, out, cfg, [b for b in cfg.eval.baselines if b == "rgb"], nones=True)
+        add_variant_stages(p, out, cfg, latent_baselines, nones=True)
     p.add("report", lambda: write_pipeline_report(out, cfg), wait=True)
     return p
 

@@ -315,18 +315,16 @@ class UniLACT(nn.Module):
         b = len(x)
         queries = self.action_queries.expand(b, -1, -1)
         hide = self.chunk if self.cfg.action_context != "all" else 0  # query rows that cannot see the prefix
-        if not decode or self.latent is None:
-            skip = self.skip(x, valid, xy)
-            if self.queries_alone:
-                return self.action_out(self.queries_only(b), skip)
-            return self.action_out(self._run(torch.cat([x, queries], 1), valid, None, hide)[:, -self.chunk :], skip)
+        if not decode or self.latent is None:  # no latent segment: the queries see the prefix, or nothing
+            h = self.queries_only(b) if self.queries_alone else self._run(torch.cat([x, queries], 1), valid, None)
+            return self.action_out(h[:, -self.chunk :], self.skip(x, valid, xy))
         m = self.latent.primary
         bos, code = self.start_token(m), self.input_code(m)
         cache = KVCache() if use_cache else None  # None: full recompute each step (the benchmark's baseline)
         codes = self.generate_codes(x, valid, bos, code, m, cache)
         if self.cfg.action_context == "codes":  # act from o_t, the text and the plan's codes
             skip = self.skip(x, valid, xy, self.plan(codes, code))
-            return {**self.action_out(self.gpt(queries, causal=True), skip), "codes": codes}
+            return {**self.action_out(self.queries_only(b), skip), "codes": codes}
         if cache is not None:  # the last latent + the action queries in one step
             n = self.latent.queries
             step = torch.cat([self.code_embed[code](codes[:, -1:]) + self.latent_pos[:, n : n + 1], queries], 1)
