@@ -122,14 +122,20 @@ def test_default_pipeline_has_every_stage_and_the_baselines(tmp_path):
 def test_parallel_pipeline_runs_the_baselines_as_one_background_lane(tmp_path):
     cfg = load_config("cpu", ["eval.baselines=[rgb,none,none-ft]"])
     p = build_pipeline(tmp_path, cfg, progress=False)
-    assert [n for n, _ in p.stages] == ["collect", "cache", "baselines", *variant_stages("unilact"), "report"]
+    # every LAM first, one after the other at every thread, and the lane's labels; then the lane
+    # and the no-latent rows' evaluations here, each once the lane has fine-tuned its policy
+    assert [n for n, _ in p.stages] == ["collect", "cache", "train-lam-unilact", "train-lam-rgb", "label-rgb",
+                                        "baselines", *variant_stages("unilact")[1:], "eval-none", "eval-none-ft",
+                                        "report"]  # fmt: skip
+    assert p.needs == {"eval-none": "finetune-none", "eval-none-ft": "finetune-none-ft"}
     assert list(p.background) == ["baselines"] and "report" in p.barriers  # the report waits for the lane
     cmd = dict(p.stages)["baselines"]()
     assert cmd[-5:] == ["--preset", str(tmp_path / "config.yaml"), "--lane", "baselines", "--quiet"]
     lane = build_pipeline(tmp_path, cfg, progress=False, lane="baselines")
     assert lane.status_path.name == "pipeline-baselines.json"  # never the main process's status file
-    assert [n for n, _ in lane.stages] == [*variant_stages("rgb"), "finetune-none", "eval-none",
-                                           "finetune-none-ft", "eval-none-ft"]  # fmt: skip
+    # the no-latent fine-tunings first (the main process waits for them); its LAM stages are done
+    # when the main process starts it
+    assert [n for n, _ in lane.stages] == ["finetune-none", "finetune-none-ft", *variant_stages("rgb")]
     with pytest.raises(ConfigError, match="lane"):
         build_pipeline(tmp_path, cfg, progress=False, lane="rgb")
 
@@ -260,8 +266,25 @@ def test_the_foreground_leaves_a_core_to_a_background_stage_and_takes_it_back(tm
         p.add("first", lambda: seen.append(torch.get_num_threads()))
         p.add_background("bg", lambda: _write_after(tmp_path / "bg.txt", 1.0))
         p.add("beside", lambda: seen.append(torch.get_num_threads()))
+        p.add("needs-bg", lambda: seen.append(torch.get_num_threads()), needs="bg")  # runs once bg has ended
         p.add("after", lambda: seen.append(torch.get_num_threads()), wait=True)
         p.run()
-        assert seen == [3, 2, 3]
+        # the core comes back at the stage that waits for bg, not when bg happens to end
+        assert seen == [3, 2, 2, 3] and torch.get_num_threads() == 3
+        assert p.done("bg") and json.loads((tmp_path / "run" / ".done" / "bg.json").read_text())["seconds"] >= 1.0
+        seen.clear()  # resumed with every stage but the last two done: the same threads as a fresh run
+        for name in ("needs-bg", "after"):
+            (tmp_path / "run" / ".done" / f"{name}.json").unlink()
+        p.run()
+        assert seen == [2, 3]
     finally:
         torch.set_num_threads(before)
+
+
+def test_a_stage_needing_what_the_background_never_made_is_an_error(tmp_path):
+    p = Pipeline(tmp_path / "run", load_config("smoke"), progress=False)
+    p.add_background("bg", lambda: _write_after(tmp_path / "bg.txt", 0.2))
+    p.add("eval-none", lambda: None, needs="finetune-none")  # the background stage makes no such marker
+    with pytest.raises(UnilactError, match="eval-none needs finetune-none"):
+        p.run()
+    assert p.done("bg") and not p.done("eval-none")

@@ -498,10 +498,12 @@ class EvalConfig:
     optimiser steps) and `none-ft` (the same for finetune.steps only: the same action-supervised
     steps as the pretrained variants). Both `none` rows because the held-out action error is still
     falling at these budgets, so either choice alone favours one side (docs/policy.md).
-    pipeline_parallel (pipeline only): the baselines' stages run in a second process (one torch
-    thread) beside UniLACT's own, the foreground on the other cores. On 2 cores this gains on the
-    policy stages (two 1-thread fine-tunings do ~1.4x the work of one 2-thread one) but not on the
-    LAM trainings, which use both threads fully (docs/results/README.md).
+    pipeline_parallel (pipeline only): every LAM is trained first, one after the other at every
+    thread; then the baselines' policy stages run in a second process (one torch thread) beside
+    UniLACT's own, the foreground on the other cores. On 2 cores this gains on the policy stages
+    (two 1-thread fine-tunings do ~1.4x the work of one 2-thread one) but would lose on the LAM
+    trainings, which use both threads fully (side by side they took 2.0-2.4x as long;
+    docs/results/README.md).
     """
 
     tasks: list[str] = field(default_factory=lambda: ["mt10"])

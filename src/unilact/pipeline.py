@@ -8,9 +8,11 @@ writes `DIR/.done/<stage>.json` when it has finished; a stage with that marker i
 stage that was interrupted resumes from its own checkpoint. `DIR/pipeline.json` says which stage
 runs now and how long each took.
 
-With `eval.pipeline_parallel` the baselines' stages are one background stage, `baselines`: a
-second `unilact pipeline --lane baselines` process (one torch thread, log in DIR/logs/) that runs
-them with their own markers beside UniLACT's stages, its status in `DIR/pipeline-baselines.json`.
+With `eval.pipeline_parallel` every LAM is trained first, one after the other at every thread
+(and the baselines' labelled), then the baselines' policy stages are one background stage,
+`baselines`: a second `unilact pipeline --lane baselines` process (one torch thread, log in
+DIR/logs/) that runs them with their own markers beside UniLACT's policy stages, its status in
+`DIR/pipeline-baselines.json`.
 """
 
 from __future__ import annotations
@@ -24,7 +26,7 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Collection
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -67,14 +69,18 @@ class Pipeline:
         self.stages: list[tuple[str, Callable[[], object]]] = []
         self.background: dict[str, Callable[[], object] | None] = {}  # stage -> what runs once its process succeeded
         self.barriers: set[str] = set()
+        self.needs: dict[str, str] = {}  # stage -> the background process's stage it needs done first
         self._job: _Job | None = None
         self._threads: int | None = None  # this process's torch threads before a background stage started
 
-    def add(self, name: str, fn: Callable[[], object], wait: bool = False) -> None:
-        """A stage; `wait`: it starts only once every background stage before it has finished."""
+    def add(self, name: str, fn: Callable[[], object], wait: bool = False, needs: str | None = None) -> None:
+        """A stage; `wait`: it starts only once every background stage before it has finished;
+        `needs`: only once the background process has finished its own stage of that name."""
         self.stages.append((name, fn))
         if wait:
             self.barriers.add(name)
+        if needs:
+            self.needs[name] = needs
 
     def add_background(self, name: str, argv: Callable[[], list[str]], then: Callable[[], object] | None = None) -> None:
         """A stage run as a subprocess (`argv()` prepares its inputs and gives its command line)
@@ -103,13 +109,20 @@ class Pipeline:
         try:
             for i, (name, fn) in enumerate(self.stages, 1):
                 head = f"[{i}/{len(self.stages)}] {name}"
-                self._reap(wait=name in self.background or name in self.barriers)
+                wait = name in self.background or name in self.barriers
+                self._reap(wait)
+                if wait:
+                    self._share_cores(False)
                 if self.done(name):
                     print(f"{head}: done earlier, skipped", flush=True)
+                    if name in self.background:  # the stages beside it run as they would with it running
+                        self._share_cores(True)
                     continue
                 if name in self.background:
                     self._launch(name, head, fn)
                     continue
+                if name in self.needs:
+                    self._wait_for(name, self.needs[name])
                 print(f"{head} ...", flush=True)
                 self._set(name, {"state": "running", "started": time.time()})
                 t0 = time.perf_counter()
@@ -121,7 +134,7 @@ class Pipeline:
                 self._job.proc.terminate()
                 self._job.proc.wait()
                 self._job = None
-                self._share_cores(False)
+            self._share_cores(False)
             if main:
                 signal.signal(signal.SIGTERM, previous)
         return self.status
@@ -146,6 +159,15 @@ class Pipeline:
         self._set(name, {"state": "running", "started": time.time(), "background": True, "log": str(log_path)})
         print(f"{head} ... (in the background, log {log_path})", flush=True)
 
+    def _wait_for(self, name: str, need: str) -> None:
+        """Block until the background process has marked its stage `need` done."""
+        while not self.done(need):
+            if self._job is None or self._job.proc.poll() is not None:
+                self._reap(wait=True)  # raises if the background stage failed
+                if not self.done(need):
+                    raise UnilactError(f"stage {name} needs {need}, which no background stage of this run made")
+            time.sleep(1.0)
+
     def _reap(self, wait: bool) -> None:
         """Finish the background stage if its process has ended (or wait for it, with `wait`)."""
         job = self._job
@@ -154,7 +176,6 @@ class Pipeline:
         rc = job.proc.wait()
         job.watcher.join()
         self._job = None
-        self._share_cores(False)
         if rc != 0:
             self._set(job.name, {"state": "failed", "returncode": rc, "log": str(job.log)})
             tail = job.log.read_text(errors="replace").strip().splitlines()[-5:]
@@ -169,8 +190,14 @@ class Pipeline:
         self._finish(job.name, job.head, seconds, job.ended_wall)
 
     def _share_cores(self, background: bool) -> None:
-        """While a background stage runs (one torch thread), this process leaves it a core; the
-        stages before and after it use them all. An OMP_NUM_THREADS the user set is kept."""
+        """From a background stage (one torch thread) to the next stage that waits for it, this
+        process leaves it a core; the stages before and after use them all. The cores come back at
+        that stage, not when the background process happens to end, and a resumed run whose
+        background stage was done earlier gives the stages after it the same threads: a stage's thread count, and so its floating-point results, follows from
+        the stage list alone, not from how fast the two processes ran. An OMP_NUM_THREADS the user
+        set is kept."""
+        if background and self._threads is not None:
+            return
         if "OMP_NUM_THREADS" in os.environ:
             return
         import torch
@@ -286,27 +313,55 @@ def build_pipeline(out: str | Path, cfg: Config, progress: bool = True, lane: st
     if lane not in (None, LANE):
         raise ConfigError(f"pipeline lane {lane!r}: the only lane is {LANE!r}")
     latent_baselines = [b for b in cfg.eval.baselines if b == "rgb"]
-    if lane == LANE:
+    if lane == LANE:  # the no-latent fine-tunings first: the main process evaluates them at its end
         p = Pipeline(out, cfg, progress, status=f"pipeline-{LANE}.json")
-        add_variant_stages(p, out, cfg, latent_baselines, nones=True)
+        add_none_stages(p, out, cfg, evaluate=False)
+        add_variant_stages(p, out, cfg, latent_baselines, nones=False)
         return p
     p = Pipeline(out, cfg, progress)
     parallel = cfg.eval.pipeline_parallel and bool(cfg.eval.baselines)
     p.add("collect", lambda: collect(cfg.collect, out / "data", resume=True, progress=progress))
+    early: list[str] = []
     if parallel:  # the cache first: both processes read it (each writes only its own label set)
         p.add("cache", lambda: build_cache(out / "data", None, cfg.data, progress=progress))
+        # The LAMs one after the other at every thread: side by side at one thread each they took
+        # 2.0-2.4x as long, the policy stages only ~1.4x (docs/results/README.md). The baselines'
+        # labels too, and the no-latent rows' evaluations in this process, to balance the two.
+        for name in ["unilact", *latent_baselines]:
+            add_train_lam(p, out, cfg, name)
+        for name in latent_baselines:
+            add_label(p, out, name)
+        early = [n for n, _ in p.stages]
         p.add_background(LANE, lambda: lane_command(out))
-    add_variant_stages(p, out, cfg, ["unilact"], nones=False)
-    if not parallel:
+    add_variant_stages(p, out, cfg, ["unilact"], nones=False, skip=early)
+    if parallel:
+        add_none_stages(p, out, cfg, train=False, needs=True)
+    else:
         add_variant_stages(p, out, cfg, latent_baselines, nones=True)
     p.add("report", lambda: write_pipeline_report(out, cfg), wait=True)
     return p
 
 
-def add_variant_stages(p: Pipeline, out: Path, cfg: Config, latent_variants: list[str], nones: bool) -> None:
+def add_train_lam(p: Pipeline, out: Path, cfg: Config, name: str) -> None:
+    """Stage `train-lam-NAME` into out/lam-NAME (`unilact`: the preset's lam.mode, `rgb`: RGB-only)."""
+    from unilact.train.stage1 import train_lam
+
+    lam_cfg = with_lam_mode(cfg, cfg.lam.mode if name == "unilact" else name)
+    p.add(f"train-lam-{name}", lambda: train_lam(out / "data", out / f"lam-{name}", lam_cfg, progress=p.progress))
+
+
+def add_label(p: Pipeline, out: Path, name: str) -> None:
+    """Stage `label-NAME`: out/lam-NAME's labels of every frame in the dataset's cache."""
+    from unilact.train.stage1 import ensure_labels
+
+    p.add(f"label-{name}", lambda: ensure_labels(out / f"lam-{name}", out / "data", progress=p.progress))
+
+
+def add_variant_stages(p: Pipeline, out: Path, cfg: Config, latent_variants: list[str], nones: bool,
+                       skip: Collection[str] = ()) -> None:  # fmt: skip
     """train-lam / label / pretrain / finetune / eval for each of `latent_variants` (`unilact`: the
-    preset's lam.mode, `rgb`: RGB-only), then, with `nones`, the no-latent baselines of eval.baselines."""
-    from unilact.train.stage1 import ensure_labels, train_lam
+    preset's lam.mode, `rgb`: RGB-only), then, with `nones`, the no-latent baselines of eval.baselines;
+    the stages in `skip` are left out (added earlier to `p`)."""
     from unilact.train.stage2 import pretrain
     from unilact.train.stage3 import finetune
 
@@ -316,21 +371,35 @@ def add_variant_stages(p: Pipeline, out: Path, cfg: Config, latent_variants: lis
         evaluate_stage(policy_dir, out / name, cfg, progress, episodes=ev.comparison_episodes)
 
     for name in latent_variants:
-        lam_cfg = with_lam_mode(cfg, cfg.lam.mode if name == "unilact" else name)
         lam, pre, ft = out / f"lam-{name}", out / f"pretrain-{name}", out / f"finetune-{name}"
-        p.add(f"train-lam-{name}", lambda c=lam_cfg, r=lam: train_lam(data, r, c, progress=progress))
-        p.add(f"label-{name}", lambda r=lam: ensure_labels(r, data, progress=progress))
+        if f"train-lam-{name}" not in skip:
+            add_train_lam(p, out, cfg, name)
+        if f"label-{name}" not in skip:
+            add_label(p, out, name)
         p.add(f"pretrain-{name}", lambda r=lam, o=pre: pretrain(r, data, o, cfg, progress=progress))
         p.add(f"finetune-{name}", lambda i=pre, o=ft: finetune(data, o, cfg, init=i, progress=progress))
         p.add(f"eval-{name}", lambda o=ft, n=name: run_eval(o, f"eval-{n}"))
-    if nones and "none" in ev.baselines:
-        ft = out / "finetune-none"
-        p.add("finetune-none", lambda: finetune(data, ft, no_latent_cfg(cfg), progress=progress))
-        p.add("eval-none", lambda: run_eval(ft, "eval-none"))
-    if nones and "none-ft" in ev.baselines:  # the same action-supervised steps as the pretrained variants
-        ft_short = out / "finetune-none-ft"
-        p.add("finetune-none-ft", lambda: finetune(data, ft_short, cfg, progress=progress))
-        p.add("eval-none-ft", lambda: run_eval(ft_short, "eval-none-ft"))
+    if nones:
+        add_none_stages(p, out, cfg)
+
+
+def add_none_stages(p: Pipeline, out: Path, cfg: Config, train: bool = True, evaluate: bool = True,
+                    needs: bool = False) -> None:  # fmt: skip
+    """finetune-/eval-NAME for the no-latent rows of eval.baselines (`none`: pretrain + finetune
+    steps, `none-ft`: finetune steps, the pretrained variants' action-supervised ones); `needs`: each
+    evaluation waits for its fine-tuning in the background process."""
+    from unilact.train.stage3 import finetune
+
+    for name, c in (("none", no_latent_cfg(cfg)), ("none-ft", cfg)):
+        if name not in cfg.eval.baselines:
+            continue
+        ft = out / f"finetune-{name}"
+        if train:
+            p.add(f"finetune-{name}", lambda c=c, ft=ft: finetune(out / "data", ft, c, progress=p.progress))
+        if evaluate:
+            p.add(f"eval-{name}", lambda ft=ft, n=name: evaluate_stage(ft, out / f"eval-{n}", cfg, p.progress,
+                                                                       episodes=cfg.eval.comparison_episodes),
+                  needs=f"finetune-{name}" if needs else None)  # fmt: skip
 
 
 def lane_command(out: Path) -> list[str]:
