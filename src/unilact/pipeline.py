@@ -193,9 +193,9 @@ class Pipeline:
         """From a background stage (one torch thread) to the next stage that waits for it, this
         process leaves it a core; the stages before and after use them all. The cores come back at
         that stage, not when the background process happens to end, and a resumed run whose
-        background stage was done earlier gives the stages after it the same threads: a stage's thread count, and so its floating-point results, follows from
-        the stage list alone, not from how fast the two processes ran. An OMP_NUM_THREADS the user
-        set is kept."""
+        background stage was done earlier gives the stages after it the same threads: a stage's
+        thread count, and so its floating-point results, follows from the stage list alone, not
+        from how fast the two processes ran. An OMP_NUM_THREADS the user set is kept."""
         if background and self._threads is not None:
             return
         if "OMP_NUM_THREADS" in os.environ:
