@@ -26,7 +26,7 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Callable, Collection
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -166,6 +166,7 @@ class Pipeline:
                 self._reap(wait=True)  # raises if the background stage failed
                 if not self.done(need):
                     raise UnilactError(f"stage {name} needs {need}, which no background stage of this run made")
+                return
             time.sleep(1.0)
 
     def _reap(self, wait: bool) -> None:
@@ -282,16 +283,27 @@ def add_lam_stages(p: Pipeline, data: Path, cfg: Config, modes, given: dict[str,
     """Stages `train-lam-MODE` (into p.out/lam-MODE, unless `given` holds a trained LAM of that
     mode) and `label-MODE` for every mode -> {mode: LAM run}: one LAM per mode, shared by every
     policy that uses it."""
-    from unilact.train.stage1 import ensure_labels, train_lam
-
     given, runs = given or {}, {}
     for mode in dict.fromkeys(modes):
         runs[mode] = given.get(mode, p.out / f"lam-{mode}")
         if mode not in given:
-            lam_cfg = with_lam_mode(cfg, mode)
-            p.add(f"train-lam-{mode}", lambda c=lam_cfg, r=runs[mode]: train_lam(data, r, c, progress=p.progress))
-        p.add(f"label-{mode}", lambda r=runs[mode]: ensure_labels(r, data, progress=p.progress))
+            add_train_lam(p, mode, data, runs[mode], with_lam_mode(cfg, mode))
+        add_label(p, mode, data, runs[mode])
     return runs
+
+
+def add_train_lam(p: Pipeline, name: str, data: Path, run: Path, lam_cfg: Config) -> None:
+    """Stage `train-lam-NAME`: stage 1 with `lam_cfg` on `data`, into `run`."""
+    from unilact.train.stage1 import train_lam
+
+    p.add(f"train-lam-{name}", lambda: train_lam(data, run, lam_cfg, progress=p.progress))
+
+
+def add_label(p: Pipeline, name: str, data: Path, run: Path) -> None:
+    """Stage `label-NAME`: the LAM `run`'s labels of every frame in `data`'s cache."""
+    from unilact.train.stage1 import ensure_labels
+
+    p.add(f"label-{name}", lambda: ensure_labels(run, data, progress=p.progress))
 
 
 def no_latent_cfg(cfg: Config) -> Config:
@@ -316,71 +328,57 @@ def build_pipeline(out: str | Path, cfg: Config, progress: bool = True, lane: st
     if lane == LANE:  # the no-latent fine-tunings first: the main process evaluates them at its end
         p = Pipeline(out, cfg, progress, status=f"pipeline-{LANE}.json")
         add_none_stages(p, out, cfg, evaluate=False)
-        add_variant_stages(p, out, cfg, latent_baselines, nones=False)
+        add_variant_stages(p, out, cfg, latent_baselines)
         return p
     p = Pipeline(out, cfg, progress)
     parallel = cfg.eval.pipeline_parallel and bool(cfg.eval.baselines)
     p.add("collect", lambda: collect(cfg.collect, out / "data", resume=True, progress=progress))
-    early: list[str] = []
     if parallel:  # the cache first: both processes read it (each writes only its own label set)
         p.add("cache", lambda: build_cache(out / "data", None, cfg.data, progress=progress))
         # The LAMs one after the other at every thread: side by side at one thread each they took
         # 2.0-2.4x as long, the policy stages only ~1.4x (docs/results/README.md). The baselines'
         # labels too, and the no-latent rows' evaluations in this process, to balance the two.
         for name in ["unilact", *latent_baselines]:
-            add_train_lam(p, out, cfg, name)
+            add_train_lam(p, name, out / "data", out / f"lam-{name}", variant_lam_cfg(cfg, name))
         for name in latent_baselines:
-            add_label(p, out, name)
-        early = [n for n, _ in p.stages]
+            add_label(p, name, out / "data", out / f"lam-{name}")
         p.add_background(LANE, lambda: lane_command(out))
-    add_variant_stages(p, out, cfg, ["unilact"], nones=False, skip=early)
+    add_variant_stages(p, out, cfg, ["unilact"], train_lam=not parallel)
     if parallel:
         add_none_stages(p, out, cfg, train=False, needs=True)
     else:
-        add_variant_stages(p, out, cfg, latent_baselines, nones=True)
+        add_variant_stages(p, out, cfg, latent_baselines)
+        add_none_stages(p, out, cfg)
     p.add("report", lambda: write_pipeline_report(out, cfg), wait=True)
     return p
 
 
-def add_train_lam(p: Pipeline, out: Path, cfg: Config, name: str) -> None:
-    """Stage `train-lam-NAME` into out/lam-NAME (`unilact`: the preset's lam.mode, `rgb`: RGB-only)."""
-    from unilact.train.stage1 import train_lam
-
-    lam_cfg = with_lam_mode(cfg, cfg.lam.mode if name == "unilact" else name)
-    p.add(f"train-lam-{name}", lambda: train_lam(out / "data", out / f"lam-{name}", lam_cfg, progress=p.progress))
+def variant_lam_cfg(cfg: Config, name: str) -> Config:
+    """The config of a pipeline variant's LAM (`unilact`: the preset's lam.mode, `rgb`: RGB-only)."""
+    return with_lam_mode(cfg, cfg.lam.mode if name == "unilact" else name)
 
 
-def add_label(p: Pipeline, out: Path, name: str) -> None:
-    """Stage `label-NAME`: out/lam-NAME's labels of every frame in the dataset's cache."""
-    from unilact.train.stage1 import ensure_labels
+def add_eval(p: Pipeline, out: Path, cfg: Config, name: str, needs: str | None = None) -> None:
+    """Stage `eval-NAME`: out/finetune-NAME in closed loop, eval.comparison_episodes per task."""
+    p.add(f"eval-{name}", lambda: evaluate_stage(out / f"finetune-{name}", out / f"eval-{name}", cfg, p.progress,
+                                                 episodes=cfg.eval.comparison_episodes), needs=needs)  # fmt: skip
 
-    p.add(f"label-{name}", lambda: ensure_labels(out / f"lam-{name}", out / "data", progress=p.progress))
 
-
-def add_variant_stages(p: Pipeline, out: Path, cfg: Config, latent_variants: list[str], nones: bool,
-                       skip: Collection[str] = ()) -> None:  # fmt: skip
+def add_variant_stages(p: Pipeline, out: Path, cfg: Config, latent_variants: list[str], train_lam: bool = True) -> None:
     """train-lam / label / pretrain / finetune / eval for each of `latent_variants` (`unilact`: the
-    preset's lam.mode, `rgb`: RGB-only), then, with `nones`, the no-latent baselines of eval.baselines;
-    the stages in `skip` are left out (added earlier to `p`)."""
+    preset's lam.mode, `rgb`: RGB-only); without `train_lam` its LAM is trained by an earlier stage."""
     from unilact.train.stage2 import pretrain
     from unilact.train.stage3 import finetune
 
-    data, ev, progress = out / "data", cfg.eval, p.progress
-
-    def run_eval(policy_dir: Path, name: str):
-        evaluate_stage(policy_dir, out / name, cfg, progress, episodes=ev.comparison_episodes)
-
+    data = out / "data"
     for name in latent_variants:
         lam, pre, ft = out / f"lam-{name}", out / f"pretrain-{name}", out / f"finetune-{name}"
-        if f"train-lam-{name}" not in skip:
-            add_train_lam(p, out, cfg, name)
-        if f"label-{name}" not in skip:
-            add_label(p, out, name)
-        p.add(f"pretrain-{name}", lambda r=lam, o=pre: pretrain(r, data, o, cfg, progress=progress))
-        p.add(f"finetune-{name}", lambda i=pre, o=ft: finetune(data, o, cfg, init=i, progress=progress))
-        p.add(f"eval-{name}", lambda o=ft, n=name: run_eval(o, f"eval-{n}"))
-    if nones:
-        add_none_stages(p, out, cfg)
+        if train_lam:
+            add_train_lam(p, name, data, lam, variant_lam_cfg(cfg, name))
+        add_label(p, name, data, lam)
+        p.add(f"pretrain-{name}", lambda r=lam, o=pre: pretrain(r, data, o, cfg, progress=p.progress))
+        p.add(f"finetune-{name}", lambda i=pre, o=ft: finetune(data, o, cfg, init=i, progress=p.progress))
+        add_eval(p, out, cfg, name)
 
 
 def add_none_stages(p: Pipeline, out: Path, cfg: Config, train: bool = True, evaluate: bool = True,
@@ -393,13 +391,11 @@ def add_none_stages(p: Pipeline, out: Path, cfg: Config, train: bool = True, eva
     for name, c in (("none", no_latent_cfg(cfg)), ("none-ft", cfg)):
         if name not in cfg.eval.baselines:
             continue
-        ft = out / f"finetune-{name}"
         if train:
-            p.add(f"finetune-{name}", lambda c=c, ft=ft: finetune(out / "data", ft, c, progress=p.progress))
+            p.add(f"finetune-{name}", lambda c=c, n=name: finetune(out / "data", out / f"finetune-{n}", c,
+                                                                   progress=p.progress))  # fmt: skip
         if evaluate:
-            p.add(f"eval-{name}", lambda ft=ft, n=name: evaluate_stage(ft, out / f"eval-{n}", cfg, p.progress,
-                                                                       episodes=cfg.eval.comparison_episodes),
-                  needs=f"finetune-{name}" if needs else None)  # fmt: skip
+            add_eval(p, out, cfg, name, needs=f"finetune-{name}" if needs else None)
 
 
 def lane_command(out: Path) -> list[str]:
