@@ -61,3 +61,23 @@ def test_bad_override_syntax_and_unknown_preset():
         load_config("cpu", ["collect.seed"])
     with pytest.raises(ConfigError, match=r"unknown preset 'cpuu'.*did you mean 'cpu'"):
         load_config("cpuu")
+
+
+def test_the_long_preset_is_the_cpu_preset_at_seven_times_the_samples():
+    """configs/cpu_long.yaml changes only the front end's sizes, the batch, the shift, the steps and
+    the pipeline's episodes (docs/policy.md): the same recipe otherwise, 7x the fine-tuning samples."""
+    import dataclasses
+
+    from unilact.pipeline import no_latent_cfg
+
+    cpu, long = load_config("cpu"), load_config("cpu_long")
+    changed = {
+        f"{section}.{k}"
+        for section in (f.name for f in dataclasses.fields(Config))
+        for k, v in dataclasses.asdict(getattr(long, section)).items()
+        if v != dataclasses.asdict(getattr(cpu, section))[k]
+    }
+    assert changed == {"data.augment_shift", "policy.conv_channels", "policy.keypoints", "pretrain.steps",
+                       "pretrain.batch_size", "finetune.steps", "finetune.batch_size", "eval.pipeline_episodes"}
+    samples = lambda c: c.finetune.steps * c.finetune.batch_size  # noqa: E731
+    assert samples(no_latent_cfg(long)) == 7 * samples(no_latent_cfg(cpu)) == 896_000

@@ -1,0 +1,21 @@
+# The cpu preset at the budget where its no-latent policy clears issue 13's seen-task bar
+# (docs/policy.md, "Seven tasks at push alone's per-task budget"): the plain BC's front-end sizes,
+# batch 64, a ±4 px shift, and 7x the cpu preset's fine-tuning samples — pretrain 3,500 + finetune
+# 10,500 = 14,000 steps of 64 (896 k samples; `none` trains all 14,000). Two training seeds of the
+# no-latent policy: 73.4% and 85.4% seen at 50 episodes per task, against the cpu preset's 60.3%.
+# About 90 min a policy on one CPU thread (so ~5 h for `unilact pipeline` here; minutes of training
+# on a GPU): it does not fit the cpu preset's hour, which is why the cpu preset stays as it is.
+extends: cpu
+data:
+  augment_shift: 4
+policy:
+  conv_channels: [32, 64, 64, 128]
+  keypoints: 32
+pretrain:
+  steps: 3500
+  batch_size: 64
+finetune:
+  steps: 10500
+  batch_size: 64
+eval:
+  pipeline_episodes: 50   # the bar's measure; ~5 min a policy here
