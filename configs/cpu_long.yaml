@@ -3,8 +3,9 @@
 # batch 64, a ±4 px shift, and 7x the cpu preset's fine-tuning samples — pretrain 3,500 + finetune
 # 10,500 = 14,000 steps of 64 (896 k samples; `none` trains all 14,000). Two training seeds of the
 # no-latent policy: 73.4% and 85.4% seen at 50 episodes per task, against the cpu preset's 60.3%.
-# About 90 min a policy on one CPU thread (so ~5 h for `unilact pipeline` here; minutes of training
-# on a GPU): it does not fit the cpu preset's hour, which is why the cpu preset stays as it is.
+# On one CPU thread beside another job: 88 min for the no-latent policy, about 2.5 h for a latent
+# variant (its full GPT pass; stage 2 runs at ~95 samples/s), so ~4-5 h for `unilact pipeline`
+# here; minutes of training on a GPU. It does not fit the cpu preset's hour, which stays as it is.
 extends: cpu
 data:
   augment_shift: 4
