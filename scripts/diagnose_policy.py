@@ -118,6 +118,16 @@ def _held_out(meta, cache, n_max=2000):
     return np.asarray(idx)[keep], [tasks[i] for i in keep]
 
 
+def _first_actions(policy, cache, rows: np.ndarray, sentence: str, batch: int = 64) -> np.ndarray:
+    """The policy's first action's xyz (N, 3) on cache frames `rows`, each acted on afresh."""
+    out = []
+    for s in range(0, len(rows), batch):
+        rgb = np.asarray(cache.rgb[rows[s : s + batch]])
+        policy.reset()
+        out.append(np.asarray(policy.act(rgb, [sentence] * len(rgb)))[:, 0, :3])
+    return np.concatenate(out)
+
+
 def text(args) -> dict:
     policy, meta, cache = _policy_and_data(args.policy)
     idx, tasks = _held_out(meta, cache)
@@ -130,12 +140,7 @@ def text(args) -> dict:
         truth = np.asarray(cache.actions[rows[:, None] + np.arange(5)])[:, 0, :3]  # first action, xyz
         errs = {}
         for label, sentence in (("right", instr[task]), ("swapped", instr[other])):
-            pred = []
-            for s in range(0, len(rows), 64):
-                rgb = np.asarray(cache.rgb[rows[s : s + 64]])
-                policy.reset()
-                pred.append(np.asarray(policy.act(rgb, [sentence] * len(rgb)))[:, 0, :3])
-            errs[label] = float(np.abs(np.concatenate(pred) - truth).mean())
+            errs[label] = float(np.abs(_first_actions(policy, cache, rows, sentence) - truth).mean())
         out[task] = {**errs, "swapped_with": other}
         print(f"{task:24s} xyz L1 right {errs['right']:.3f}   swapped ({other}) {errs['swapped']:.3f}", flush=True)
     return out
@@ -267,12 +272,8 @@ def _demo_actions(policy, meta, cache) -> dict:
         eps = [cache.episodes[i] for i in meta[split] if cache.episodes[i]["task_name"] == "reach-v3"]
         rows = np.concatenate([np.arange(e["start"], e["start"] + e["length"] - 5) for e in eps])
         first = np.searchsorted(rows, [e["start"] for e in eps])
-        expert, pred = np.asarray(cache.actions[rows])[:, :3], []
-        for s in range(0, len(rows), 64):
-            policy.reset()
-            rgb = np.asarray(cache.rgb[rows[s : s + 64]])
-            pred.append(np.asarray(policy.act(rgb, [eps[0]["instruction"]] * len(rgb)))[:, 0, :3])
-        pred = np.concatenate(pred)
+        expert = np.asarray(cache.actions[rows])[:, :3]
+        pred = _first_actions(policy, cache, rows, eps[0]["instruction"])
         out[split.split("_")[0]] = {
             ax: {"expert_frame0": float(np.abs(expert[first, k]).mean()), "policy_frame0": float(np.abs(pred[first, k]).mean()),
                  "expert_all": float(np.abs(expert[:, k]).mean()), "policy_all": float(np.abs(pred[:, k]).mean()),
