@@ -283,6 +283,17 @@ def _demo_actions(policy, meta, cache) -> dict:
     return out
 
 
+def miss_summary(rows: list[dict]) -> tuple[dict | None, dict | None]:
+    """The failed episodes' median |miss| and mean signed miss at the closest approach (total and split
+    along / right / up of the camera ray); (None, None) when every episode succeeded."""
+    fail = [r for r in rows if not r["success"]]
+    if not fail:
+        return None, None
+    parts = ("min_dist", "along", "right", "up")
+    return ({k: float(np.median([abs(r[k]) for r in fail])) for k in parts},
+            {k: float(np.mean([r[k] for r in fail])) for k in parts[1:]})  # fmt: skip
+
+
 def reach(args) -> dict:
     policy, meta, cache = _policy_and_data(args.policy)
     collect = json.loads((Path(meta["dataset"]) / "meta" / "unilact.json").read_text())["collect"]
@@ -310,20 +321,19 @@ def reach(args) -> dict:
         env.close()
     goals = np.array([r["goal"] for r in rows])
     hands = goals + np.array([r["err_xyz"] for r in rows])
-    parts = ("min_dist", "along", "right", "up")
-    fail = [r for r in rows if not r["success"]] or rows
+    fail_abs, fail_mean = miss_summary(rows)
     summary = {"success": sum(r["success"] for r in rows), "episodes": len(rows),
                "within_10cm": sum(r["min_dist"] < 0.10 for r in rows), "camera_pos": eye.tolist(),
                "hand_follows_goal": {ax: float(np.polyfit(goals[:, k], hands[:, k], 1)[0]) for k, ax in enumerate("xyz")},
-               "failures_median_abs": {k: float(np.median([abs(r[k]) for r in fail])) for k in parts},
-               "failures_mean": {k: float(np.mean([r[k] for r in fail])) for k in parts[1:]},
+               "failures_median_abs": fail_abs, "failures_mean": fail_mean,
                "one_view_ceiling": ceiling_1v, "first_frame_probe_r2": probe0, "demo_actions": demo}  # fmt: skip
     m, b, f = summary["failures_median_abs"], summary["failures_mean"], summary["hand_follows_goal"]
+    misses = (f"Failures' median |error| {m['min_dist']:.3f} m: along the camera ray {m['along']:.3f}, across it "
+              f"right {m['right']:.3f}, up {m['up']:.3f} (mean signed {b['along']:+.3f}, {b['right']:+.3f}, "
+              f"{b['up']:+.3f})") if m else "No failures."  # fmt: skip
     print(f"reach: {summary['success']}/{len(rows)} within 5 cm, {summary['within_10cm']} within 10 cm at the closest "
           f"approach; there the hand follows the goal by x {f['x']:.2f}, y {f['y']:.2f}, z {f['z']:.2f} (slope; 1 = "
-          f"exactly). Failures' median |error| {m['min_dist']:.3f} m: along the camera ray {m['along']:.3f}, across "
-          f"it right {m['right']:.3f}, up {m['up']:.3f} (mean signed {b['along']:+.3f}, {b['right']:+.3f}, "
-          f"{b['up']:+.3f})")  # fmt: skip
+          f"exactly). {misses}")  # fmt: skip
     print(f"one view's ceiling (the mean goal of each image position at {size} px, to 1/4 or 1 px): "
           f"{ceiling_1v['0.25px']['success']:.0%}, {ceiling_1v['1.0px']['success']:.0%}; frame-0 tokens -> goal R² "
           + ", ".join(f"{ax} {v:.2f}" for ax, v in probe0.items()))  # fmt: skip

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scripts"))
-from diagnose_policy import one_view_ceiling, split_error  # noqa: E402
+from diagnose_policy import miss_summary, one_view_ceiling, split_error  # noqa: E402
 
 EYE = np.array([0.84, 0.32, 0.60])  # the `near` camera
 GOAL = np.array([0.05, 0.85, 0.15])
@@ -58,3 +58,11 @@ def test_without_the_image_position_the_guess_is_the_box_centre():
     assert blind["success"] == pytest.approx(blind["box_centre_success"], abs=0.02)
     seen = one_view_ceiling(env, EYE, n=40_000, bin_px=1.0)
     assert seen["success"] > blind["success"] + 0.3  # the image position says most of where the goal is
+
+
+def test_the_miss_statistics_cover_the_failures_only_and_none_without_failures():
+    row = {"min_dist": 0.02, "along": 0.01, "right": -0.01, "up": 0.0}
+    rows = [{"success": True, **row}, {"success": False, **row, "min_dist": 0.3, "along": -0.2}]
+    med, mean = miss_summary(rows)
+    assert med["min_dist"] == pytest.approx(0.3) and mean["along"] == pytest.approx(-0.2)
+    assert miss_summary([rows[0]]) == (None, None)  # not the successes' errors under the failures' name
