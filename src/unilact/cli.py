@@ -199,6 +199,27 @@ def cmd_study(args) -> int:
     return 0
 
 
+def cmd_compare(args) -> int:
+    from pathlib import Path
+
+    from unilact.data.lerobot import write_json_atomic
+    from unilact.eval.compare import compare_markdown, compare_results, load_groups, plot_compare
+    from unilact.pipeline import write_text_atomic
+
+    groups, files = load_groups(args.runs)
+    summary = compare_results(groups, files, n_boot=args.n_boot, seed=args.boot_seed)
+    text = compare_markdown(summary)
+    print(text, end="")
+    for path, write in ((args.out, lambda p: write_text_atomic(p, text)),
+                        (args.json, lambda p: write_json_atomic(p, summary)),
+                        (args.plot, lambda p: plot_compare(summary, p))):  # fmt: skip
+        if path:
+            Path(path).parent.mkdir(parents=True, exist_ok=True)
+            write(Path(path))
+            print(f"wrote {path}", file=sys.stderr)
+    return 0
+
+
 def cmd_eval_calvin(args) -> int:
     from unilact.eval.calvin import evaluate_calvin
     from unilact.policy import Policy
@@ -476,6 +497,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     _add_config_args(p)
     p.set_defaults(func=cmd_study)
+
+    p = sub.add_parser("compare", help="per-task table and paired differences of eval.json results you trained "
+                       "yourself, several seeds per name (docs/eval.md)")  # fmt: skip
+    p.add_argument("runs", nargs="+", metavar="NAME=EVAL[,EVAL...]",
+                   help="a variant's eval.json files (or `unilact eval --out` folders), one per training seed")
+    p.add_argument("--out", help="also write the Markdown report here")
+    p.add_argument("--json", help="also write the summary (fractions, intervals) as JSON here")
+    p.add_argument("--plot", help="also write a per-task bar chart (PNG) here")
+    p.add_argument("--n-boot", type=int, default=10_000, help="bootstrap replicates (default 10000)")
+    p.add_argument("--boot-seed", type=int, default=0, help="bootstrap RNG seed (the report is deterministic)")
+    p.set_defaults(func=cmd_compare)
 
     p = sub.add_parser("info", help="model sizes (trainable / frozen parameters) of a preset, or of a trained policy")
     p.add_argument("--policy", help="a `pretrain` / `finetune` run directory: its sizes and the data it used")

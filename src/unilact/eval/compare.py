@@ -1,0 +1,237 @@
+"""Compare policies trained by hand: `unilact compare NAME=EVAL[,EVAL...] ...` (docs/eval.md).
+
+    unilact compare none=runs/none-s0/eval,runs/none-s1/eval unilact=runs/u-s0/eval --out cmp.md
+
+Each EVAL is an `eval.json` (or the folder holding one); several under one name are that
+variant's training seeds. `unilact study` does the same for the cells it trains itself; this is
+for runs made with `finetune` / `pretrain` and a preset of one's own (e.g. `cpu_long`).
+
+Every result must have run the same tasks on the same layout seeds (paired,
+`paired.aligned_outcomes`), or the comparison is refused. Reported:
+- per name: the per-task success averaged over its seeds, and the seen / unseen mean with a
+  Student-t 95% interval over seeds (none with one seed);
+- per pair of names: a - b with a hierarchical paired-bootstrap interval (seeds and episodes
+  resampled, `study_stats.hierarchical_difference`). With one seed on each side it holds both
+  trained policies fixed: it says nothing about training-seed noise, and the report says so;
+- with two seeds of some name: the pooled seed-to-seed σ of the seen mean and the smallest
+  difference detectable at the seeds given.
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+from pathlib import Path
+
+import numpy as np
+
+from unilact.errors import UnilactError
+from unilact.eval.paired import aligned_outcomes
+from unilact.eval.study_stats import (
+    detectable_difference,
+    evaluation_std,
+    hierarchical_difference,
+    pooled_seed_std,
+    seed_interval,
+    seeds_needed,
+)
+
+SPLITS = ("seen", "unseen")
+
+
+def load_result(path: str | Path) -> dict:
+    """The eval.json at `path` (a file, or a folder holding eval.json), checked to have per-episode outcomes."""
+    path = Path(path)
+    file = path / "eval.json" if path.is_dir() else path
+    if not file.is_file():
+        raise UnilactError(f"{file}: no such eval.json (pass the file or the folder `unilact eval --out` wrote)")
+    try:
+        result = json.loads(file.read_text())
+    except json.JSONDecodeError as e:
+        raise UnilactError(f"{file}: not JSON ({e})") from None
+    tasks = result.get("tasks") if isinstance(result, dict) else None
+    if not isinstance(tasks, dict) or not tasks:
+        raise UnilactError(f"{file}: field 'tasks' is missing or empty; is this an `unilact eval` result?")
+    for name, t in tasks.items():
+        if not isinstance(t, dict) or not isinstance(t.get("per_episode"), list) or "seen" not in t:
+            raise UnilactError(f"{file}: tasks.{name} has no 'per_episode' list or 'seen' flag; "
+                               "it cannot be paired (re-run `unilact eval`)")  # fmt: skip
+    return result
+
+
+def parse_spec(spec: str) -> tuple[str, list[str]]:
+    """`NAME=A,B` -> ("NAME", ["A", "B"])."""
+    name, sep, paths = spec.partition("=")
+    files = [p for p in paths.split(",") if p]
+    if not sep or not name or not files:
+        raise UnilactError(f"compare: {spec!r} is not NAME=EVAL[,EVAL...] (e.g. none=runs/none-s0/eval)")
+    return name, files
+
+
+def load_groups(specs: list[str]) -> tuple[dict[str, list[dict]], dict[str, list[str]]]:
+    """({name: [result per seed]}, {name: [its files]}) of `NAME=EVAL,...` arguments, in their order."""
+    groups, files = {}, {}
+    for spec in specs:
+        name, paths = parse_spec(spec)
+        if name in groups:
+            raise UnilactError(f"compare: name {name!r} is given twice; list all its seeds in one NAME=A,B,...")
+        groups[name], files[name] = [load_result(p) for p in paths], paths
+    if len(groups) < 1:
+        raise UnilactError("compare: give at least one NAME=EVAL")
+    return groups, files
+
+
+def _check_paired(groups: dict[str, list[dict]], files: dict[str, list[str]]) -> None:
+    ref_name = next(iter(groups))
+    ref = groups[ref_name][0]
+    for name, results in groups.items():
+        for r, f in zip(results, files[name], strict=True):
+            try:
+                aligned_outcomes(ref, r)
+            except UnilactError as e:
+                raise UnilactError(f"compare: {f} ({name}) and {files[ref_name][0]} ({ref_name}) are {e}") from None
+
+
+def compare_results(groups: dict[str, list[dict]], files: dict[str, list[str]] | None = None,
+                    n_boot: int = 10_000, seed: int = 0) -> dict:  # fmt: skip
+    """The comparison's summary (units: success fractions in [0, 1]; ci95 = [lo, hi])."""
+    files = files or {n: [f"{n}[{i}]" for i in range(len(rs))] for n, rs in groups.items()}
+    _check_paired(groups, files)
+    ref = next(iter(groups.values()))[0]
+    tasks = list(ref["tasks"])
+    seen = {t: bool(ref["tasks"][t]["seen"]) for t in tasks}
+    variants = {}
+    for name, results in groups.items():
+        per_seed = [{t: float(r["tasks"][t]["rate"]) for t in tasks} for r in results]
+        variants[name] = {
+            "files": files[name],
+            "seeds": len(results),
+            "per_seed": per_seed,
+            "per_task": {t: float(np.mean([s[t] for s in per_seed])) for t in tasks},
+            "episodes_per_task": sorted({int(r["tasks"][t]["episodes"]) for r in results for t in tasks}),
+            **{split: seed_interval([r.get(split) for r in results]) for split in SPLITS},
+        }
+    pairs = []
+    for a, b in itertools.combinations(groups, 2):
+        for split in SPLITS:
+            d = hierarchical_difference(groups[a], groups[b], seen=split == "seen", n_boot=n_boot, seed=seed)
+            if d is not None:
+                pairs.append({"a": a, "b": b, "split": split, "diff": d["diff"], "ci95": [d["lo"], d["hi"]],
+                              "differs": d["differs"], "seeds_a": d["seeds_a"], "seeds_b": d["seeds_b"]})  # fmt: skip
+    sigma, dof = pooled_seed_std([[r["seen"] for r in rs] for rs in groups.values()])
+    noise = [x for rs in groups.values() for r in rs if (x := evaluation_std(r, seen=True)) is not None]
+    sigma_eval = float(np.sqrt(np.mean(np.square(noise)))) if noise else None
+    seeds = min(len(rs) for rs in groups.values())
+    spread = {
+        "sigma": sigma,
+        "dof": dof,
+        "sigma_eval": sigma_eval,
+        "seeds": seeds,
+        "mdd": None,
+        "seeds_for_10_points": None,
+    }
+    if sigma is not None:
+        used = max(sigma, sigma_eval or 0.0)
+        spread.update(mdd=detectable_difference(used, seeds), seeds_for_10_points=seeds_needed(used, 0.10))
+    return {"units": "success fractions in [0, 1]; ci95 = [lo, hi]", "tasks": tasks, "seen": seen,
+            "variants": variants, "pairs": pairs, "seed_spread": spread, "n_boot": n_boot, "boot_seed": seed}  # fmt: skip
+
+
+def _pct(x: float | None) -> str:
+    return "–" if x is None else f"{100 * x:.1f}"
+
+
+def _mean(m: dict) -> str:
+    """`70.9 [62.0, 79.8]`; a t-interval of a few seeds can pass 0 or 100 and is cut there."""
+    if m["mean"] is None:
+        return "–"
+    if m["lo"] is None:
+        return f"{_pct(m['mean'])} (1 seed)"
+    return f"{_pct(m['mean'])} [{_pct(max(0.0, m['lo']))}, {_pct(min(1.0, m['hi']))}]"
+
+
+def _short(task: str) -> str:
+    return task.removesuffix("-v3")
+
+
+def compare_markdown(s: dict) -> str:
+    """The summary as a Markdown report: per-task table, split means, paired differences, seed spread."""
+    seen_tasks = [t for t in s["tasks"] if s["seen"][t]]
+    unseen_tasks = [t for t in s["tasks"] if not s["seen"][t]]
+    order = seen_tasks + unseen_tasks
+    splits = [sp for sp, ts in zip(SPLITS, (seen_tasks, unseen_tasks), strict=True) if ts]
+    lines = ["# Comparison of evaluated policies (`unilact compare`)", "",
+             "Success in %, each variant's per-task rate averaged over its seeds; every result ran the same "
+             "layout seeds (paired).", "",
+             "| variant | seeds | " + " | ".join(_short(t) + ("" if s["seen"][t] else " (unseen)") for t in order)
+             + "".join(f" | {sp}" for sp in splits) + " |",
+             "|---" * (len(order) + 2 + len(splits)) + "|"]  # fmt: skip
+    for name, v in s["variants"].items():
+        cells = [f"{100 * v['per_task'][t]:.0f}" for t in order]
+        lines.append(
+            f"| {name} | {v['seeds']} | " + " | ".join(cells) + "".join(f" | {_mean(v[sp])}" for sp in splits) + " |"
+        )
+    eps = sorted({e for v in s["variants"].values() for e in v["episodes_per_task"]})
+    lines += ["", f"Episodes per task: {', '.join(map(str, eps))}. {' / '.join(splits).capitalize()}: mean over "
+              "seeds with its Student-t 95% interval (none with one seed; cut at 0 and 100).", ""]  # fmt: skip
+    if s["pairs"]:
+        lines += ["## Paired differences", "",
+                  f"Points, a − b; hierarchical paired bootstrap over seeds and episodes ({s['n_boot']:,} replicates, "
+                  "95%).", "", "| a − b | split | seeds | difference |", "|---|---|---|---|"]  # fmt: skip
+        for p in s["pairs"]:
+            lo, hi = p["ci95"]
+            text = f"{100 * p['diff']:+.1f} [{100 * lo:+.1f}, {100 * hi:+.1f}]" + (
+                "" if p["differs"] else ", no difference"
+            )
+            lines.append(f"| {p['a']} − {p['b']} | {p['split']} | {p['seeds_a']} vs {p['seeds_b']} | {text} |")
+        if any(p["seeds_a"] == 1 or p["seeds_b"] == 1 for p in s["pairs"]):
+            lines += ["", "A side with one seed holds that trained policy fixed: its interval counts the evaluation "
+                      "episodes only, not what another training seed would give."]  # fmt: skip
+        if any(n in (2, 3) for p in s["pairs"] for n in (p["seeds_a"], p["seeds_b"])):
+            lines += ["", "Resampling two or three seeds gives few distinct draws, so those intervals understate the "
+                      "seed-to-seed spread: read them beside the spread below."]  # fmt: skip
+        lines.append("")
+    sp = s["seed_spread"]
+    lines += ["## Seed spread", ""]
+    if sp["sigma"] is None:
+        lines.append("No variant has two seeds: the seed-to-seed spread is unmeasured, so no difference above can be "
+                     "read as one between variants.")  # fmt: skip
+    else:
+        dof = f"{sp['dof']} degree{'s' if sp['dof'] > 1 else ''} of freedom"
+        lines.append(f"Pooled std over seeds of the seen mean: {_pct(sp['sigma'])} points ({dof}; the evaluation "
+                     f"episodes alone give {_pct(sp['sigma_eval'])}). At {sp['seeds']} seed{'s' if sp['seeds'] > 1 else ''} "
+                     f"per variant a difference of {_pct(sp['mdd'])} points is found 80% of the time (α 0.05); "
+                     f"{sp['seeds_for_10_points']} seeds per variant resolve 10 points.")  # fmt: skip
+    return "\n".join(lines) + "\n"
+
+
+def plot_compare(s: dict, path: Path) -> None:
+    """Per-task success per variant: bars at the seed mean, a dot per seed."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    order = [t for t in s["tasks"] if s["seen"][t]] + [t for t in s["tasks"] if not s["seen"][t]]
+    names = list(s["variants"])
+    width = 0.8 / len(names)
+    fig, ax = plt.subplots(figsize=(max(6, 1.1 * len(order)), 3.2))
+    for k, name in enumerate(names):
+        v = s["variants"][name]
+        xs = np.arange(len(order)) + (k - (len(names) - 1) / 2) * width
+        ax.bar(xs, [100 * v["per_task"][t] for t in order], width * 0.9, label=f"{name} ({v['seeds']} seed(s))")
+        for seed_rates in v["per_seed"]:
+            ax.plot(xs, [100 * seed_rates[t] for t in order], "k.", ms=3)
+    n_seen = sum(s["seen"][t] for t in order)
+    if 0 < n_seen < len(order):
+        ax.axvline(n_seen - 0.5, color="grey", linestyle=":", linewidth=0.8)
+    ax.set_xticks(range(len(order)), [_short(t) for t in order], rotation=30, ha="right", fontsize=8)
+    ax.set_ylabel("success (%)")
+    ax.set_ylim(0, 105)
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.0, 1.0))
+    ax.set_title("bars: mean over seeds; dots: each seed", fontsize=9)
+    fig.tight_layout()
+    tmp = path.with_name(path.stem + ".tmp" + path.suffix)
+    fig.savefig(tmp, dpi=90)
+    plt.close(fig)
+    tmp.replace(path)

@@ -1,0 +1,91 @@
+"""`unilact compare`: hand-trained runs' eval.json files, several seeds per name (synthetic results)."""
+
+import json
+
+import numpy as np
+import pytest
+
+from test_paired import result
+from unilact.cli import main
+from unilact.errors import UnilactError
+from unilact.eval.compare import compare_markdown, compare_results, load_result, parse_spec
+
+SEEN = {"reach-v3", "push-v3"}
+
+
+def policy(first: dict[str, int], n: int = 20) -> dict:
+    """Solves the first `first[task]` of the `n` layouts of each task (same layouts for every policy)."""
+    return result({t: list(np.arange(n) < k) for t, k in first.items()}, SEEN)
+
+
+def write(tmp_path, name: str, r: dict, folder: bool = False) -> str:
+    path = tmp_path / name
+    if folder:
+        path.mkdir()
+        (path / "eval.json").write_text(json.dumps(r))
+        return str(path)
+    path.write_text(json.dumps(r))
+    return str(path)
+
+
+def test_seed_means_differences_and_files(tmp_path, capsys):
+    a0 = write(tmp_path, "a0.json", policy({"reach-v3": 16, "push-v3": 12, "drawer-close-v3": 4}))
+    a1 = write(tmp_path, "a1", policy({"reach-v3": 12, "push-v3": 8, "drawer-close-v3": 4}), folder=True)
+    b0 = write(tmp_path, "b0.json", policy({"reach-v3": 4, "push-v3": 4, "drawer-close-v3": 4}))
+    out, js, png = tmp_path / "r" / "cmp.md", tmp_path / "cmp.json", tmp_path / "cmp.png"
+    rc = main(["compare", f"big={a0},{a1}", f"small={b0}", "--out", str(out), "--json", str(js), "--plot", str(png),
+               "--n-boot", "2000"])  # fmt: skip
+    assert rc == 0
+    s = json.loads(js.read_text())
+    big = s["variants"]["big"]
+    assert big["seeds"] == 2 and big["per_task"]["reach-v3"] == pytest.approx(0.7)  # (16 + 12) / 2 of 20
+    assert big["seen"]["mean"] == pytest.approx((0.7 + 0.5) / 2)  # seeds' seen means 0.7 and 0.5
+    assert big["seen"]["std"] == pytest.approx(np.std([0.7, 0.5], ddof=1))
+    assert s["variants"]["small"]["seen"]["lo"] is None  # one seed: no interval
+    seen = [p for p in s["pairs"] if p["split"] == "seen"][0]
+    assert (seen["a"], seen["b"]) == ("big", "small") and seen["diff"] == pytest.approx(0.6 - 0.2)
+    unseen = [p for p in s["pairs"] if p["split"] == "unseen"][0]
+    assert unseen["diff"] == 0.0 and not unseen["differs"]
+    assert s["seed_spread"]["sigma"] == pytest.approx(np.std([0.7, 0.5], ddof=1)) and s["seed_spread"]["dof"] == 1
+    text = out.read_text()
+    assert text == capsys.readouterr().out
+    assert "| variant | seeds | reach | push | drawer-close (unseen) | seen | unseen |" in text
+    assert "| big | 2 | 70 | 50 | 20 | 60.0 [0.0, 100.0] | 20.0 [20.0, 20.0] |" in text  # t(0.975, 1) cut at 0/100
+    assert "holds that trained policy fixed" in text and "few distinct draws" in text
+    assert png.stat().st_size > 1000 and not list(tmp_path.glob("*.tmp*"))
+
+
+def test_one_seed_each_says_the_spread_is_unmeasured():
+    a = policy({"reach-v3": 15, "push-v3": 15})
+    b = policy({"reach-v3": 5, "push-v3": 5})
+    s = compare_results({"a": [a], "b": [b]}, n_boot=500)
+    text = compare_markdown(s)
+    assert s["seed_spread"]["sigma"] is None and "unmeasured" in text
+    assert "| unseen" not in text  # no unseen task, no unseen column or row
+    assert [p["split"] for p in s["pairs"]] == ["seen"] and s["pairs"][0]["differs"]
+
+
+def test_results_on_other_layouts_are_refused(tmp_path, capsys):
+    a = write(tmp_path, "a.json", policy({"reach-v3": 5, "push-v3": 5}))
+    other = result({"reach-v3": [True] * 20, "push-v3": [True] * 20}, SEEN, seed0=7)
+    b = write(tmp_path, "b.json", other)
+    assert main(["compare", f"a={a}", f"b={b}"]) == 2
+    err = capsys.readouterr().err
+    assert "b.json (b)" in err and "not paired" in err and "other layouts" in err
+
+
+def test_bad_arguments_and_files_name_the_problem(tmp_path):
+    with pytest.raises(UnilactError, match="NAME=EVAL"):
+        parse_spec("runs/a/eval.json")
+    with pytest.raises(UnilactError, match="no such eval.json"):
+        load_result(tmp_path / "missing")
+    (tmp_path / "bad.json").write_text("{not json")
+    with pytest.raises(UnilactError, match="bad.json: not JSON"):
+        load_result(tmp_path / "bad.json")
+    r = policy({"reach-v3": 3})
+    del r["tasks"]["reach-v3"]["per_episode"]
+    (tmp_path / "old.json").write_text(json.dumps(r))
+    with pytest.raises(UnilactError, match=r"tasks.reach-v3 has no 'per_episode'"):
+        load_result(tmp_path / "old.json")
+    good = write(tmp_path, "g.json", policy({"reach-v3": 3}))
+    assert main(["compare", f"a={good}", f"a={good}"]) == 2  # a name twice
