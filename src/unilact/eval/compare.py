@@ -118,7 +118,7 @@ def compare_results(groups: dict[str, list[dict]], files: dict[str, list[str]] |
             if d is not None:
                 pairs.append({"a": a, "b": b, "split": split, "diff": d["diff"], "ci95": [d["lo"], d["hi"]],
                               "differs": d["differs"], "seeds_a": d["seeds_a"], "seeds_b": d["seeds_b"]})  # fmt: skip
-    sigma, dof = pooled_seed_std([[r["seen"] for r in rs] for rs in groups.values()])
+    sigma, dof = pooled_seed_std([[r.get("seen") for r in rs] for rs in groups.values()])
     noise = [x for rs in groups.values() for r in rs if (x := evaluation_std(r, seen=True)) is not None]
     sigma_eval = float(np.sqrt(np.mean(np.square(noise)))) if noise else None
     seeds = min(len(rs) for rs in groups.values())
