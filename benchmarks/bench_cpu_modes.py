@@ -35,8 +35,8 @@ from unilact.train.stage3 import action_loss
 MODES = ("eager", "adamw-foreach", "adamw-fused", "channels-last", "compile-encoder", "compile")
 
 
-def build(preset: str, overrides: list[str], mode: str, batch_size: int) -> tuple:
-    """(step function, batch size) for one mode: the same weights (seed 0) and batch for every mode."""
+def build(preset: str, overrides: list[str], mode: str, batch_size: int):
+    """The step function of one mode: the same weights (seed 0) and batch for every mode."""
     cfg = load_config(preset, overrides)
     torch.manual_seed(0)
     model = policy_for_preset(cfg).train()
@@ -67,7 +67,7 @@ def build(preset: str, overrides: list[str], mode: str, batch_size: int) -> tupl
         opt.step()
         opt.zero_grad(set_to_none=True)
 
-    return step, batch_size
+    return step
 
 
 def main() -> None:
@@ -88,7 +88,7 @@ def main() -> None:
           f"torch {torch.__version__}")  # fmt: skip
     steps, warm = {}, {}
     for m in modes:
-        fn, _ = build(args.preset, args.overrides, m, b)
+        fn = build(args.preset, args.overrides, m, b)
         t = time.perf_counter()
         for _ in range(3):  # warm-up; for compile modes, the compilation
             fn()

@@ -31,6 +31,8 @@ import torch
 from unilact.config import STUDY_VARIANTS, Config, dump_yaml, to_dict
 from unilact.data.lerobot import write_json_atomic
 from unilact.errors import ConfigError
+from unilact.eval.study_stats import percent as _pct
+from unilact.eval.study_stats import seed_mean_text as _interval
 from unilact.pipeline import Pipeline, add_lam_stages, no_latent_cfg, with_lam_mode, with_policy_seed, write_text_atomic
 
 # Comparisons reported, in this order, for each pair whose two variants the study runs.
@@ -446,18 +448,6 @@ def stage_times(out: Path, results: Path) -> dict:
     stages finished in `out` (this one)."""
     now = _done_times(out)
     return _merge_stage_times(results, now) if now or (results / "stages.json").is_file() else {}
-
-
-def _pct(x: float | None) -> str:
-    return "–" if x is None else f"{100 * x:.1f}"
-
-
-def _interval(m: dict) -> str:
-    if m["mean"] is None:
-        return "missing"
-    if m["lo"] is None:
-        return f"{_pct(m['mean'])} (1 seed)"
-    return f"{_pct(m['mean'])} [{_pct(m['lo'])}, {_pct(m['hi'])}]"
 
 
 def _budget_label(summary: dict, budget: str) -> str:

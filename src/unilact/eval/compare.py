@@ -33,8 +33,10 @@ from unilact.eval.study_stats import (
     hierarchical_difference,
     pooled_seed_std,
     seed_interval,
+    seed_mean_text,
     seeds_needed,
 )
+from unilact.eval.study_stats import percent as _pct
 
 SPLITS = ("seen", "unseen")
 
@@ -137,17 +139,9 @@ def compare_results(groups: dict[str, list[dict]], files: dict[str, list[str]] |
             "variants": variants, "pairs": pairs, "seed_spread": spread, "n_boot": n_boot, "boot_seed": seed}  # fmt: skip
 
 
-def _pct(x: float | None) -> str:
-    return "–" if x is None else f"{100 * x:.1f}"
-
-
 def _mean(m: dict) -> str:
-    """`70.9 [62.0, 79.8]`; a t-interval of a few seeds can pass 0 or 100 and is cut there."""
-    if m["mean"] is None:
-        return "–"
-    if m["lo"] is None:
-        return f"{_pct(m['mean'])} (1 seed)"
-    return f"{_pct(m['mean'])} [{_pct(max(0.0, m['lo']))}, {_pct(min(1.0, m['hi']))}]"
+    """`70.9 [62.0, 79.8]` cut at 0 and 100, `70.9 (1 seed)`, `–` without seeds."""
+    return seed_mean_text(m, missing="–", cut=True)
 
 
 def _short(task: str) -> str:

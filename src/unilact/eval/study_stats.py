@@ -90,6 +90,22 @@ def hierarchical_difference(a: list[dict], b: list[dict], seen: bool | None = No
             "differs": differs}  # fmt: skip
 
 
+def percent(x: float | None) -> str:
+    """A fraction as `70.9` (percent, one decimal), `–` for None."""
+    return "–" if x is None else f"{100 * x:.1f}"
+
+
+def seed_mean_text(m: dict, missing: str = "missing", cut: bool = False) -> str:
+    """A `seed_interval` as `70.9 [62.0, 79.8]`, `70.9 (1 seed)`, or `missing` without seeds;
+    `cut`: clip the interval to [0, 100] (a t-interval over a few seeds can pass either end)."""
+    if m["mean"] is None:
+        return missing
+    if m["lo"] is None:
+        return f"{percent(m['mean'])} (1 seed)"
+    lo, hi = (max(0.0, m["lo"]), min(1.0, m["hi"])) if cut else (m["lo"], m["hi"])
+    return f"{percent(m['mean'])} [{percent(lo)}, {percent(hi)}]"
+
+
 def pooled_seed_std(groups: list[list[float]]) -> tuple[float | None, int]:
     """Pooled std over seeds, sqrt(Σ_g Σ_s (x_gs - x̄_g)² / Σ_g (n_g - 1)), of several groups
     (e.g. variants) -> (σ, degrees of freedom); None when no group has two seeds."""
