@@ -300,6 +300,9 @@ class TrainConfig:
     Stages 1-2 refuse it: they train on every non-held-out episode without actions.
     tasks (stage 3 only, `finetune.tasks`): fine-tune on the demos of these tasks only (training
     and held-out; names as the dataset stores them, e.g. [push-v3]); None: every task's demos.
+    task_balance (stage 3 only, `finetune.task_balance`): draw every task's frames equally often
+    (an epoch gives each task an equal share of its draws) instead of every frame once per epoch,
+    which gives a task the share of the frames its episodes' lengths give it.
     """
 
     steps: int = 2000
@@ -318,6 +321,7 @@ class TrainConfig:
     compile: bool = False
     demos_per_task: int | None = None
     tasks: list[str] | None = None
+    task_balance: bool = False
 
     def __post_init__(self):
         if self.tasks is not None and not self.tasks:
@@ -340,6 +344,9 @@ class TrainConfig:
         if self.tasks is not None:
             raise ConfigError(f"{section}.tasks={self.tasks}: stages 1-2 train on every task's non-held-out "
                               "episodes; choosing the demos' tasks is a fine-tuning key, finetune.tasks")  # fmt: skip
+        if self.task_balance:
+            raise ConfigError(f"{section}.task_balance=true: stages 1-2 draw every non-held-out frame once per "
+                              "epoch; balancing the demos' tasks is a fine-tuning key, finetune.task_balance")  # fmt: skip
 
 
 TARGETS = ("u", "r", "d")  # latent target modalities of stages 2-3: unified, RGB, depth

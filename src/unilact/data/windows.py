@@ -227,6 +227,12 @@ class PolicyWindows(_Windows):
     def __len__(self) -> int:
         return len(self.index)
 
+    def sample_tasks(self) -> np.ndarray:
+        """(len(self),) int: each sample's task, numbered in dataset order (`finetune.task_balance`)."""
+        names = list(dict.fromkeys(e["task_name"] for e in self.cache.episodes))
+        episode_task = np.array([names.index(e["task_name"]) for e in self.cache.episodes])
+        return episode_task[self.frame_episode[self.index]]
+
     def __getitem__(self, i: int) -> dict:
         g = int(self.index[i])
         ep = int(self.frame_episode[g])
