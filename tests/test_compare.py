@@ -89,3 +89,20 @@ def test_bad_arguments_and_files_name_the_problem(tmp_path):
         load_result(tmp_path / "old.json")
     good = write(tmp_path, "g.json", policy({"reach-v3": 3}))
     assert main(["compare", f"a={good}", f"a={good}"]) == 2  # a name twice
+
+
+def test_tasks_restricts_every_result_and_recomputes_its_means(tmp_path, capsys):
+    wide = write(tmp_path, "wide.json", policy({"reach-v3": 16, "push-v3": 4, "drawer-close-v3": 10}))
+    narrow = write(tmp_path, "narrow.json", policy({"reach-v3": 8, "push-v3": 4}))
+    assert main(["compare", f"wide={wide}", f"narrow={narrow}", "--n-boot", "200"]) == 2  # other task sets
+    assert "not paired" in capsys.readouterr().err
+    js = tmp_path / "cmp.json"
+    rc = main(["compare", f"wide={wide}", f"narrow={narrow}", "--tasks", "reach-v3,push-v3", "--json", str(js),
+               "--n-boot", "200"])  # fmt: skip
+    assert rc == 0
+    s = json.loads(js.read_text())
+    assert list(s["variants"]["wide"]["per_task"]) == ["reach-v3", "push-v3"]
+    assert s["variants"]["wide"]["seen"]["mean"] == pytest.approx((0.8 + 0.2) / 2)
+    assert s["variants"]["wide"]["unseen"]["mean"] is None and s["pairs"][0]["diff"] == pytest.approx(0.2)
+    assert main(["compare", f"wide={wide}", f"narrow={narrow}", "--tasks", "drawer-close-v3"]) == 2
+    assert "narrow.json has no task drawer-close-v3" in capsys.readouterr().err

@@ -206,7 +206,7 @@ def cmd_compare(args) -> int:
     from unilact.eval.compare import compare_markdown, compare_results, load_groups, plot_compare
     from unilact.pipeline import write_text_atomic
 
-    groups, files = load_groups(args.runs)
+    groups, files = load_groups(args.runs, [t for t in (args.tasks or "").split(",") if t])
     summary = compare_results(groups, files, n_boot=args.n_boot, seed=args.boot_seed)
     text = compare_markdown(summary)
     print(text, end="")
@@ -502,6 +502,8 @@ def build_parser() -> argparse.ArgumentParser:
                        "yourself, several seeds per name (docs/eval.md)")  # fmt: skip
     p.add_argument("runs", nargs="+", metavar="NAME=EVAL[,EVAL...]",
                    help="a variant's eval.json files (or `unilact eval --out` folders), one per training seed")
+    p.add_argument("--tasks", help="compare over these tasks only (a,b,c; every result must have run them), "
+                   "e.g. a 10-task pipeline evaluation against 7-task runs")  # fmt: skip
     p.add_argument("--out", help="also write the Markdown report here")
     p.add_argument("--json", help="also write the summary (fractions, intervals) as JSON here")
     p.add_argument("--plot", help="also write a per-task bar chart (PNG) here")

@@ -7,7 +7,8 @@ variant's training seeds. `unilact study` does the same for the cells it trains 
 for runs made with `finetune` / `pretrain` and a preset of one's own (e.g. `cpu_long`).
 
 Every result must have run the same tasks on the same layout seeds (paired,
-`paired.aligned_outcomes`), or the comparison is refused. Reported:
+`paired.aligned_outcomes`), or the comparison is refused; `--tasks a,b` compares over those tasks
+only (each result must have run them). Reported:
 - per name: the per-task success averaged over its seeds, and the seen / unseen mean with a
   Student-t 95% interval over seeds (none with one seed);
 - per pair of names: a - b with a hierarchical paired-bootstrap interval (seeds and episodes
@@ -70,14 +71,35 @@ def parse_spec(spec: str) -> tuple[str, list[str]]:
     return name, files
 
 
-def load_groups(specs: list[str]) -> tuple[dict[str, list[dict]], dict[str, list[str]]]:
-    """({name: [result per seed]}, {name: [its files]}) of `NAME=EVAL,...` arguments, in their order."""
+def restrict_tasks(result: dict, tasks: list[str], file: str) -> dict:
+    """`result` with only `tasks` (in that order), its seen / unseen / overall means recomputed
+    over them as `unilact eval` computes them (the mean of the tasks' rates); a task the result
+    did not run is an error naming the file."""
+    missing = [t for t in tasks if t not in result["tasks"]]
+    if missing:
+        raise UnilactError(f"compare: {file} has no task {', '.join(missing)} (it ran {', '.join(result['tasks'])})")
+    kept = {t: result["tasks"][t] for t in tasks}
+
+    def mean(which):
+        rates = [float(v["rate"]) for v in kept.values() if which is None or bool(v["seen"]) == which]
+        return float(np.mean(rates)) if rates else None
+
+    return {**result, "tasks": kept, "seen": mean(True), "unseen": mean(False), "overall": mean(None)}
+
+
+def load_groups(specs: list[str], tasks: list[str] | None = None) -> tuple[dict[str, list[dict]], dict[str, list[str]]]:
+    """({name: [result per seed]}, {name: [its files]}) of `NAME=EVAL,...` arguments, in their order;
+    with `tasks`, each result restricted to those (`restrict_tasks`: e.g. a 10-task pipeline
+    evaluation against 7-task runs of the seen tasks)."""
     groups, files = {}, {}
     for spec in specs:
         name, paths = parse_spec(spec)
         if name in groups:
             raise UnilactError(f"compare: name {name!r} is given twice; list all its seeds in one NAME=A,B,...")
-        groups[name], files[name] = [load_result(p) for p in paths], paths
+        results = [load_result(p) for p in paths]
+        if tasks:
+            results = [restrict_tasks(r, tasks, p) for r, p in zip(results, paths, strict=True)]
+        groups[name], files[name] = results, paths
     if len(groups) < 1:
         raise UnilactError("compare: give at least one NAME=EVAL")
     return groups, files
