@@ -7,26 +7,26 @@ from torch import nn
 
 from unilact.config import TrainConfig, load_config
 from unilact.errors import ConfigError
-from unilact.train.loop import balanced_order, batch_indices, train
+from unilact.train.loop import balanced_order, batch_indices, group_members, train
 
 
 def test_balanced_order_gives_every_group_an_equal_share():
     groups = np.repeat([0, 1, 2], [2, 5, 13])  # n = 20: shares 7, 7, 6
-    order = balanced_order(groups, np.random.default_rng(0))
+    order = balanced_order(group_members(groups), np.random.default_rng(0))
     assert len(order) == 20
     assert np.bincount(groups[order]).tolist() == [7, 7, 6]
     small = np.bincount(order[groups[order] == 0], minlength=2)
     assert sorted(small.tolist()) == [3, 4]  # 7 slots over 2 samples: each 3 or 4 times
     big = order[groups[order] == 2]
     assert len(set(big.tolist())) == 6  # a larger group: a subset, no repeats
-    assert np.array_equal(order, balanced_order(groups, np.random.default_rng(0)))
-    assert not np.array_equal(order, balanced_order(groups, np.random.default_rng(1)))
+    assert np.array_equal(order, balanced_order(group_members(groups), np.random.default_rng(0)))
+    assert not np.array_equal(order, balanced_order(group_members(groups), np.random.default_rng(1)))
 
 
 def test_batch_indices_balanced_over_an_epoch_and_unchanged_without_groups():
     cfg = TrainConfig(batch_size=10, seed=3)
     groups = np.repeat([0, 1], [90, 10])  # one task has 90% of the frames
-    drawn = np.concatenate([batch_indices(100, s, 0, cfg, 0, 1, groups) for s in range(10)])  # one epoch
+    drawn = np.concatenate([batch_indices(100, s, 0, cfg, 0, 1, group_members(groups)) for s in range(10)])  # one epoch
     assert np.bincount(groups[drawn]).tolist() == [50, 50]
     plain = np.concatenate([batch_indices(100, s, 0, cfg, 0, 1) for s in range(10)])
     assert np.array_equal(plain, np.random.default_rng((3, 0)).permutation(100))  # the default order, bit for bit

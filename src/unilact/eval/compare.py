@@ -32,6 +32,7 @@ from unilact.eval.study_stats import (
     detectable_difference,
     evaluation_std,
     hierarchical_difference,
+    mean_rate,
     pooled_seed_std,
     seed_interval,
     seed_mean_text,
@@ -79,12 +80,8 @@ def restrict_tasks(result: dict, tasks: list[str], file: str) -> dict:
     if missing:
         raise UnilactError(f"compare: {file} has no task {', '.join(missing)} (it ran {', '.join(result['tasks'])})")
     kept = {t: result["tasks"][t] for t in tasks}
-
-    def mean(which):
-        rates = [float(v["rate"]) for v in kept.values() if which is None or bool(v["seen"]) == which]
-        return float(np.mean(rates)) if rates else None
-
-    return {**result, "tasks": kept, "seen": mean(True), "unseen": mean(False), "overall": mean(None)}
+    means = {split: mean_rate(kept, which) for split, which in (("seen", True), ("unseen", False), ("overall", None))}
+    return {**result, "tasks": kept, **means}
 
 
 def load_groups(specs: list[str], tasks: list[str] | None = None) -> tuple[dict[str, list[dict]], dict[str, list[str]]]:

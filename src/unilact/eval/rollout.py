@@ -29,6 +29,7 @@ from tqdm import tqdm
 from unilact.data.lerobot import write_json_atomic
 from unilact.data.media import encode_video
 from unilact.errors import ConfigError, UnilactError
+from unilact.eval.study_stats import mean_rate
 from unilact.sim import instructions as paraphrases
 from unilact.sim.metaworld import FPS, TaskEnv, check_camera, resolve_tasks
 
@@ -326,17 +327,12 @@ def task_summary(results: list[EpisodeResult], seen: bool) -> dict:
     }
 
 
-def _mean_rate(per_task: dict, which: bool | None) -> float | None:
-    rates = [t["rate"] for t in per_task.values() if which is None or t["seen"] == which]
-    return float(np.mean(rates)) if rates else None
-
-
 def summarize(per_task: dict, wall: float, counters: Counters) -> dict:
-    overall = _mean_rate(per_task, None)
+    overall = mean_rate(per_task, None)
     return {
         "tasks": per_task,
-        "seen": _mean_rate(per_task, True),
-        "unseen": _mean_rate(per_task, False),
+        "seen": mean_rate(per_task, True),
+        "unseen": mean_rate(per_task, False),
         "overall": overall,
         "pc_success": 100.0 * overall,
         "wall_s": round(wall, 3),

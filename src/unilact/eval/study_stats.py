@@ -46,6 +46,13 @@ def seed_interval(values: list[float], level: float = 0.95) -> dict:
     return {"mean": mean, "lo": mean - half, "hi": mean + half, "n": len(x), "std": std}
 
 
+def mean_rate(per_task: dict, which: bool | None) -> float | None:
+    """The mean of the tasks' success rates over the seen (True), unseen (False) or all (None)
+    tasks of an eval result's `tasks`; None when there is no such task."""
+    rates = [t["rate"] for t in per_task.values() if which is None or t["seen"] == which]
+    return float(np.mean(rates)) if rates else None
+
+
 def seed_outcomes(a: list[dict], b: list[dict], seen: bool | None = None,
                   tasks: list[str] | None = None) -> tuple[list[str], list[np.ndarray], list[np.ndarray]]:  # fmt: skip
     """(tasks, per task a (S_a, E_t) and b (S_b, E_t) success arrays) of two variants' per-seed

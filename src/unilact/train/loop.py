@@ -67,30 +67,32 @@ def lr_at(step: int, cfg: TrainConfig) -> float:
     return cfg.lr * (cfg.min_lr_ratio + (1 - cfg.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * min(1.0, progress))))
 
 
-def balanced_order(groups: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-    """An epoch's order of the samples 0..n-1 in which each group (task) fills an equal share.
+def group_members(groups: np.ndarray) -> list[np.ndarray]:
+    """(n,) group (task) of every sample -> each group's sample indices, groups in sorted order."""
+    _, inverse = np.unique(groups, return_inverse=True)
+    return [np.flatnonzero(inverse == k) for k in range(inverse.max() + 1)]
 
-    `groups` (n,) gives each sample's group. Each of the G groups gets n // G slots (the first
-    n % G groups one more): a group with fewer samples fills them with its samples in shuffled
-    passes (each at most once more than another), a larger one with a fresh random subset. The
-    slots are then shuffled together."""
-    names, inverse = np.unique(groups, return_inverse=True)
-    n, g = len(groups), len(names)
+
+def balanced_order(members: list[np.ndarray], rng: np.random.Generator) -> np.ndarray:
+    """An epoch's order of the n samples (`group_members`) in which each group (task) fills an
+    equal share: each of the G groups gets n // G slots (the first n % G groups one more); a group
+    with fewer samples fills them with its samples in shuffled passes (each at most once more than
+    another), a larger one with a fresh random subset. The slots are then shuffled together."""
+    n, g = sum(len(m) for m in members), len(members)
     out = []
-    for k in range(g):
-        members = np.flatnonzero(inverse == k)
+    for k, m in enumerate(members):
         slots = n // g + (k < n % g)
-        passes = -(-slots // len(members))
-        out.append(np.concatenate([rng.permutation(members) for _ in range(passes)])[:slots])
+        passes = -(-slots // len(m))
+        out.append(np.concatenate([rng.permutation(m) for _ in range(passes)])[:slots])
     return rng.permutation(np.concatenate(out))
 
 
 def batch_indices(n: int, step: int, micro: int, cfg: TrainConfig, rank: int, world: int,
-                  groups: np.ndarray | None = None) -> np.ndarray:  # fmt: skip
+                  members: list[np.ndarray] | None = None) -> np.ndarray:  # fmt: skip
     """This rank's sample indices for micro-batch `micro` of optimiser step `step`.
 
-    Epoch e is a permutation of range(n) drawn from (seed, e), or with `groups` (each sample's
-    task, `finetune.task_balance`) an order of n draws in which every task has an equal share
+    Epoch e is a permutation of range(n) drawn from (seed, e), or with `members` (each task's
+    samples, `group_members`; `finetune.task_balance`) an order of n draws in which every task has an equal share
     (`balanced_order`); the global batch of a step is the next `batch_size` entries (wrapping into
     the next epoch), split evenly over ranks."""
     size = cfg.batch_size // cfg.grad_accum
@@ -99,7 +101,7 @@ def batch_indices(n: int, step: int, micro: int, cfg: TrainConfig, rank: int, wo
     while len(idx) < size:
         epoch, offset = divmod(pos, n)
         rng = np.random.default_rng((cfg.seed, epoch))
-        perm = rng.permutation(n) if groups is None else balanced_order(groups, rng)
+        perm = rng.permutation(n) if members is None else balanced_order(members, rng)
         take = min(size - len(idx), n - offset)
         idx.extend(perm[offset : offset + take])
         pos += take
@@ -287,7 +289,7 @@ def train(
     bar = tqdm(total=cfg.steps, initial=step, desc=run_dir.name, unit="step", disable=not (progress and is_main()),
                dynamic_ncols=True)  # fmt: skip
     t0, seen = time.perf_counter(), 0
-    groups = dataset.sample_tasks() if cfg.task_balance else None  # (n,) task of every sample
+    members = group_members(dataset.sample_tasks()) if cfg.task_balance else None  # each task's samples
     while step < cfg.steps:
         for group in optimizer.param_groups:
             group["lr"] = lr_at(step, cfg)
@@ -296,7 +298,7 @@ def train(
         if hasattr(dataset, "set_epoch"):  # augmentation draws depend on the step: resumable, never repeated
             dataset.set_epoch(step)
         for micro in range(cfg.grad_accum):
-            idx = batch_indices(len(dataset), step, micro, cfg, rank, world, groups)
+            idx = batch_indices(len(dataset), step, micro, cfg, rank, world, members)
             batch = to_device(collate([dataset[int(i)] for i in idx]), device)
             with autocast:
                 loss, logs = step_loss(train_model, batch, step)
