@@ -12,6 +12,8 @@ is the median over rounds, the ratio is eager's median over the mode's.
     channels-last   model and images in channels-last memory format
     compile-encoder torch.compile of the conv front end only
     compile         torch.compile of the whole policy forward
+    bf16            forward and loss under torch.autocast("cpu", bfloat16) (oneDNN's bf16 kernels
+                    where the CPU has avx512_bf16 / AMX); weights and AdamW stay float32
 
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_cpu_modes.py [--preset cpu_long] [--rounds 5]
 
@@ -32,7 +34,7 @@ from unilact.models.policy import policy_for_preset
 from unilact.train.loop import configure_optimizer
 from unilact.train.stage3 import action_loss
 
-MODES = ("eager", "adamw-foreach", "adamw-fused", "channels-last", "compile-encoder", "compile")
+MODES = ("eager", "adamw-foreach", "adamw-fused", "channels-last", "compile-encoder", "compile", "bf16")
 
 
 def build(preset: str, overrides: list[str], mode: str, batch_size: int):
@@ -60,8 +62,9 @@ def build(preset: str, overrides: list[str], mode: str, batch_size: int):
         forward = torch.compile(model)
 
     def step() -> None:
-        out = forward(batch["rgb"], batch["instruction"], None, None, True)
-        loss = action_loss(model, out, batch)[0]
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=mode == "bf16"):
+            out = forward(batch["rgb"], batch["instruction"], None, None, True)
+            loss = action_loss(model, out, batch)[0]
         loss.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.finetune.grad_clip)
         opt.step()
