@@ -1,8 +1,10 @@
-"""Can the no-latent policy train several times cheaper per sample on a CPU? (docs/policy.md)
+"""Can the policy train several times cheaper per sample on a CPU? (docs/policy.md)
 
-Times one stage-3 optimiser step of the no-latent policy (the pipeline's `none` row: forward,
-action loss, backward, clipping, AdamW) on a synthetic in-memory batch, in each execution mode
-below, against eager PyTorch measured in the same run. Modes are timed round-robin (every round
+Times one optimiser step (forward, loss, backward, clipping, AdamW) on a synthetic in-memory batch,
+of `--stage` none (default: stage 3 of the no-latent policy, the pipeline's `none` row), pretrain
+(stage 2 of a latent variant: the latent loss, one target per step in turn, on random codes) or
+finetune (stage 3 of a latent variant: latent and action losses, the full GPT pass), in each
+execution mode below, against eager PyTorch measured in the same run. Modes are timed round-robin (every round
 times each mode once), so a machine that slows down mid-run slows all of them alike; the figure
 is the median over rounds, the ratio is eager's median over the mode's.
 
@@ -16,6 +18,7 @@ is the median over rounds, the ratio is eager's median over the mode's.
                     where the CPU has avx512_bf16 / AMX); weights and AdamW stay float32
 
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_cpu_modes.py [--preset cpu_long] [--rounds 5]
+        [--stage none|pretrain|finetune]
 
 A mode other than eager changes the floating-point results (the committed pipeline reproduces bit
 for bit only in eager with the per-tensor AdamW); compile times are printed separately.
@@ -32,12 +35,15 @@ import torch
 from unilact.config import load_config
 from unilact.models.policy import policy_for_preset
 from unilact.train.loop import configure_optimizer
+from unilact.train.stage2 import latent_loss
 from unilact.train.stage3 import action_loss
 
 MODES = ("eager", "adamw-foreach", "adamw-fused", "channels-last", "compile-encoder", "compile", "bf16")
+STAGES = ("none", "pretrain", "finetune")
+LABELS = "bench"  # the label-set name of the random codes
 
 
-def build(preset: str, overrides: list[str], mode: str, batch_size: int):
+def build(preset: str, overrides: list[str], mode: str, batch_size: int, stage: str = "none"):
     """The step function of one mode: the same weights (seed 0) and batch for every mode."""
     cfg = load_config(preset, overrides)
     torch.manual_seed(0)
@@ -52,6 +58,9 @@ def build(preset: str, overrides: list[str], mode: str, batch_size: int):
     texts = ["push the puck to the goal", "reach the goal", "open the door", "press the button"] * (batch_size // 4 + 1)
     batch = {"rgb": rgb, "instruction": texts[:batch_size], "actions": torch.rand(batch_size, k, 4, generator=gen) * 2 - 1,
              "action_mask": torch.ones(batch_size, k, dtype=torch.bool)}  # fmt: skip
+    n = model.latent.queries
+    batch["targets"] = {f"{LABELS}/z_{c}": torch.randint(0, size, (batch_size, n), generator=gen)
+                        for c, size in model.latent.sizes.items()}  # fmt: skip
     forward = model
     if mode == "channels-last":
         model.to(memory_format=torch.channels_last)
@@ -61,10 +70,18 @@ def build(preset: str, overrides: list[str], mode: str, batch_size: int):
     elif mode == "compile":
         forward = torch.compile(model)
 
+    turn = iter(range(10**9))
+
+    def loss_of() -> torch.Tensor:
+        if stage == "none":
+            return action_loss(model, forward(batch["rgb"], batch["instruction"], None, None, True), batch)[0]
+        target = model.targets[next(turn) % len(model.targets)]  # stages 2-3 take one target per step in turn
+        lat, _, out = latent_loss(forward, batch, LABELS, target, with_actions=stage == "finetune")
+        return lat + action_loss(model, out, batch)[0] if stage == "finetune" else lat
+
     def step() -> None:
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=mode == "bf16"):
-            out = forward(batch["rgb"], batch["instruction"], None, None, True)
-            loss = action_loss(model, out, batch)[0]
+            loss = loss_of()
         loss.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.finetune.grad_clip)
         opt.step()
@@ -79,6 +96,8 @@ def main() -> None:
     ap.add_argument("--batch-size", type=int, help="default: the preset's finetune.batch_size")
     ap.add_argument("--rounds", type=int, default=5, help="round-robin rounds (each times every mode once)")
     ap.add_argument("--steps", type=int, default=10, help="timed steps per mode and round")
+    ap.add_argument("--stage", default="none", choices=STAGES,
+                    help="none: the no-latent policy's stage 3; pretrain / finetune: a latent variant's stage 2 / 3")  # fmt: skip
     ap.add_argument("--modes", default=",".join(MODES), help=f"comma-separated subset of {','.join(MODES)}")
     ap.add_argument("overrides", nargs="*", metavar="KEY=VALUE")
     args = ap.parse_args()
@@ -87,11 +106,12 @@ def main() -> None:
         raise SystemExit(f"--modes: need eager (the baseline) and only modes of {MODES}, got {modes}")
     cfg = load_config(args.preset, args.overrides)
     b = args.batch_size or cfg.finetune.batch_size
-    print(f"preset {args.preset}, no-latent stage 3, batch {b}, {torch.get_num_threads()} torch thread(s), "
+    what = {"none": "no-latent stage 3", "pretrain": "latent stage 2", "finetune": "latent stage 3"}[args.stage]
+    print(f"preset {args.preset}, {what}, batch {b}, {torch.get_num_threads()} torch thread(s), "
           f"torch {torch.__version__}")  # fmt: skip
     steps, warm = {}, {}
     for m in modes:
-        fn = build(args.preset, args.overrides, m, b)
+        fn = build(args.preset, args.overrides, m, b, args.stage)
         t = time.perf_counter()
         for _ in range(3):  # warm-up; for compile modes, the compilation
             fn()
