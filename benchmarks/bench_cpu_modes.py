@@ -3,7 +3,8 @@
 Times one optimiser step (forward, loss, backward, clipping, AdamW) on a synthetic in-memory batch,
 of `--stage` none (default: stage 3 of the no-latent policy, the pipeline's `none` row), pretrain
 (stage 2 of a latent variant: the latent loss, one target per step in turn, on random codes) or
-finetune (stage 3 of a latent variant: latent and action losses, the full GPT pass), in each
+finetune (stage 3 of a latent variant: its fine-tuning targets' latent loss with the action
+queries blocked from the latents as stage 3 draws it, plus the action loss), in each
 execution mode below, against eager PyTorch measured in the same run. Modes are timed round-robin (every round
 times each mode once), so a machine that slows down mid-run slows all of them alike; the figure
 is the median over rounds, the ratio is eager's median over the mode's.
@@ -27,6 +28,7 @@ for bit only in eager with the per-tensor AdamW); compile times are printed sepa
 from __future__ import annotations
 
 import argparse
+import itertools
 import statistics
 import time
 
@@ -36,7 +38,7 @@ from unilact.config import load_config
 from unilact.models.policy import policy_for_preset
 from unilact.train.loop import configure_optimizer
 from unilact.train.stage2 import latent_loss
-from unilact.train.stage3 import action_loss
+from unilact.train.stage3 import action_loss, finetune_targets, latent_block
 
 MODES = ("eager", "adamw-foreach", "adamw-fused", "channels-last", "compile-encoder", "compile", "bf16")
 STAGES = ("none", "pretrain", "finetune")
@@ -57,7 +59,8 @@ def build(preset: str, overrides: list[str], mode: str, batch_size: int, stage: 
     rgb = torch.randint(0, 256, (batch_size, 3, s, s), dtype=torch.uint8, generator=gen)
     texts = ["push the puck to the goal", "reach the goal", "open the door", "press the button"] * (batch_size // 4 + 1)
     batch = {"rgb": rgb, "instruction": texts[:batch_size], "actions": torch.rand(batch_size, k, 4, generator=gen) * 2 - 1,
-             "action_mask": torch.ones(batch_size, k, dtype=torch.bool)}  # fmt: skip
+             "action_mask": torch.ones(batch_size, k, dtype=torch.bool),
+             "latent_valid": torch.ones(batch_size, dtype=torch.bool)}  # fmt: skip
     n = model.latent.queries
     batch["targets"] = {f"{LABELS}/z_{c}": torch.randint(0, size, (batch_size, n), generator=gen)
                         for c, size in model.latent.sizes.items()}  # fmt: skip
@@ -70,14 +73,18 @@ def build(preset: str, overrides: list[str], mode: str, batch_size: int, stage: 
     elif mode == "compile":
         forward = torch.compile(model)
 
-    turn = iter(range(10**9))
+    turn = itertools.count()
+    targets = finetune_targets(model) if stage == "finetune" else model.targets
 
-    def loss_of() -> torch.Tensor:
+    def loss_of() -> torch.Tensor:  # the step losses of stage2.pretrain and stage3.finetune
         if stage == "none":
             return action_loss(model, forward(batch["rgb"], batch["instruction"], None, None, True), batch)[0]
-        target = model.targets[next(turn) % len(model.targets)]  # stages 2-3 take one target per step in turn
-        lat, _, out = latent_loss(forward, batch, LABELS, target, with_actions=stage == "finetune")
-        return lat + action_loss(model, out, batch)[0] if stage == "finetune" else lat
+        target = targets[next(turn) % len(targets)]  # one target per step in turn
+        if stage == "pretrain":
+            return latent_loss(forward, batch, LABELS, target)[0]
+        block = latent_block(batch, model.cfg.latent_mask_prob)
+        lat, _, out = latent_loss(forward, batch, LABELS, target, with_actions=True, block_latents=block)
+        return model.cfg.latent_weight * lat + action_loss(model, out, batch)[0]
 
     def step() -> None:
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=mode == "bf16"):
