@@ -37,8 +37,8 @@ import torch
 from unilact.config import load_config
 from unilact.models.policy import policy_for_preset
 from unilact.train.loop import configure_optimizer
-from unilact.train.stage2 import latent_loss
-from unilact.train.stage3 import action_loss, finetune_targets, latent_block
+from unilact.train.stage2 import pretrain_step_loss
+from unilact.train.stage3 import finetune_step_loss, finetune_targets
 
 MODES = ("eager", "adamw-foreach", "adamw-fused", "channels-last", "compile-encoder", "compile", "bf16")
 STAGES = ("none", "pretrain", "finetune")
@@ -74,17 +74,12 @@ def build(preset: str, overrides: list[str], mode: str, batch_size: int, stage: 
         forward = torch.compile(model)
 
     turn = itertools.count()
-    targets = finetune_targets(model) if stage == "finetune" else model.targets
 
-    def loss_of() -> torch.Tensor:  # the step losses of stage2.pretrain and stage3.finetune
-        if stage == "none":
-            return action_loss(model, forward(batch["rgb"], batch["instruction"], None, None, True), batch)[0]
-        target = targets[next(turn) % len(targets)]  # one target per step in turn
+    def loss_of() -> torch.Tensor:  # the step losses stage2.pretrain and stage3.finetune train on
         if stage == "pretrain":
-            return latent_loss(forward, batch, LABELS, target)[0]
-        block = latent_block(batch, model.cfg.latent_mask_prob)
-        lat, _, out = latent_loss(forward, batch, LABELS, target, with_actions=True, block_latents=block)
-        return model.cfg.latent_weight * lat + action_loss(model, out, batch)[0]
+            return pretrain_step_loss(forward, batch, next(turn), LABELS, model.targets, model.cfg.task)[0]
+        targets = finetune_targets(model) if stage == "finetune" else []
+        return finetune_step_loss(forward, batch, next(turn), LABELS, targets, model.cfg)[0]
 
     def step() -> None:
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=mode == "bf16"):

@@ -215,6 +215,31 @@ def test_tiny_model_overfits_one_batch(text_dir):
     assert act_logs["l1_arm"] < 0.05 and act_logs["bce_gripper"] < 0.5, act_logs
 
 
+
+def test_finetune_step_loss_weighs_the_latent_loss_and_turns_targets_by_step(text_dir):
+    """Stage 3's step loss (the one `finetune` and benchmarks/bench_cpu_modes.py train on) is
+    latent_weight x the latent loss of targets[step % len] + the action loss; no targets: actions only."""
+    from unilact.train.stage2 import latent_loss
+    from unilact.train.stage3 import action_loss, finetune_step_loss
+
+    model = tiny_model(text_dir)
+    rgb, texts, codes = inputs()
+    batch = {"rgb": rgb, "instruction": texts, "actions": torch.rand(3, 5, 4) * 2 - 1,
+             "action_mask": torch.ones(3, 5, dtype=torch.bool), "latent_valid": torch.ones(3, dtype=torch.bool),
+             "targets": {f"s/z_{c}": codes for c in ("unified", "rgb", "depth")}}  # fmt: skip
+    blocked = torch.ones(3, dtype=torch.bool)  # latent_mask_prob 1.0: every sample blocked, no draw
+    policy = dataclasses.replace(model.cfg, latent_mask_prob=1.0, latent_weight=0.3)
+    for step, target in ((0, "u"), (1, "r"), (5, "d")):
+        loss, logs = finetune_step_loss(model, batch, step, "s", ["u", "r", "d"], policy)
+        lat, _, out = latent_loss(model, batch, "s", target, with_actions=True, block_latents=blocked)
+        torch.testing.assert_close(loss, 0.3 * lat + action_loss(model, out, batch)[0])
+        assert f"ce_{target}" in logs and logs["loss"] == pytest.approx(loss.item())
+    alone, logs = finetune_step_loss(model, batch, 0, None, [], policy)
+    plain = action_loss(model, model(rgb, texts, None, None, True), batch)[0]
+    torch.testing.assert_close(alone, plain)
+    assert not any(k.startswith("ce_") for k in logs)
+
+
 # ---------------------------------------------------------------- the stages end to end, tiny
 
 

@@ -202,6 +202,15 @@ def labelled_cache(lam_run: str | Path, dataset: str | Path, progress: bool, cfg
     return cache, name
 
 
+def pretrain_step_loss(m, batch: dict, step: int, label_set: str, targets: list[str],
+                       task: str) -> tuple[torch.Tensor, dict]:  # fmt: skip
+    """Stage 2's loss of one step: the latent loss of one target in turn, or of the shared `multi`
+    start token when `task` is multi. `m` may be DDP-wrapped or compiled."""
+    target = MULTI if task == MULTI else targets[step % len(targets)]
+    loss, logs, _ = latent_loss(m, batch, label_set, target)
+    return loss, {"loss": loss.item(), **logs}
+
+
 def pretrain(lam_run: str | Path, dataset: str | Path, out: str | Path, cfg: Config, progress: bool = True,
              stop_after: int | None = None) -> Path:  # fmt: skip
     """Stage 2 into run directory `out` (resumed when it holds a checkpoint) -> out."""
@@ -226,9 +235,7 @@ def pretrain(lam_run: str | Path, dataset: str | Path, out: str | Path, cfg: Con
             "train_episodes": train_eps, "val_episodes": val_eps}  # fmt: skip
 
     def step_loss(m, batch, step):
-        target = MULTI if cfg.policy.task == MULTI else targets[step % len(targets)]
-        loss, logs, _ = latent_loss(m, batch, label_set, target)
-        return loss, {"loss": loss.item(), **logs}
+        return pretrain_step_loss(m, batch, step, label_set, targets, cfg.policy.task)
 
     train(model, train_set, cfg.pretrain, out, step_loss,
           evaluate=lambda m, step: latent_accuracy(m, val_set, eval_idx, label_set),

@@ -183,15 +183,7 @@ def finetune(dataset: str | Path, out: str | Path, cfg: Config, init: str | Path
             "tasks": cfg.finetune.tasks}  # fmt: skip
 
     def step_loss(m, batch, step):
-        if ft_targets:
-            block = latent_block(batch, cfg.policy.latent_mask_prob)
-            target = ft_targets[step % len(ft_targets)]
-            lat, logs, out = latent_loss(m, batch, label_set, target, with_actions=True, block_latents=block)
-        else:
-            out, lat, logs = m(batch["rgb"], batch["instruction"], None, None, True), 0.0, {}
-        act, act_logs = action_loss(m, out, batch)
-        loss = cfg.policy.latent_weight * lat + act
-        return loss, {"loss": loss.item(), **logs, **act_logs}
+        return finetune_step_loss(m, batch, step, label_set, ft_targets, cfg.policy)
 
     train(model, train_set, cfg.finetune, out, step_loss,
           evaluate=lambda m, step: action_metrics(m, val_set, eval_idx, label_set),
@@ -204,6 +196,22 @@ def finetune(dataset: str | Path, out: str | Path, cfg: Config, init: str | Path
         report_meta = {**meta, "step": cfg.finetune.steps, "mean_action_l1": mean_action_l1(model, val_set, eval_idx)}
         write_policy_report(out, "Stage 3: action fine-tuning", report_meta, base)
     return out
+
+
+def finetune_step_loss(m, batch: dict, step: int, label_set: str | None, targets: list[str],
+                       policy: PolicyConfig) -> tuple[torch.Tensor, dict]:  # fmt: skip
+    """Stage 3's loss of one step: latent_weight x the latent loss of one fine-tuning target (in
+    turn; some samples' action queries blocked from the latents) + the action loss; with no
+    `targets` (the no-latent policy), the action loss alone. `m` may be DDP-wrapped or compiled."""
+    if targets:
+        block = latent_block(batch, policy.latent_mask_prob)
+        target = targets[step % len(targets)]
+        lat, logs, out = latent_loss(m, batch, label_set, target, with_actions=True, block_latents=block)
+    else:
+        out, lat, logs = m(batch["rgb"], batch["instruction"], None, None, True), 0.0, {}
+    act, act_logs = action_loss(m, out, batch)
+    loss = policy.latent_weight * lat + act
+    return loss, {"loss": loss.item(), **logs, **act_logs}
 
 
 def latent_block(batch: dict, p: float) -> torch.Tensor:
