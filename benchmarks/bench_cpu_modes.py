@@ -74,12 +74,12 @@ def build(preset: str, overrides: list[str], mode: str, batch_size: int, stage: 
         forward = torch.compile(model)
 
     turn = itertools.count()
+    ft_targets = finetune_targets(model) if stage == "finetune" else []  # none: actions only
 
     def loss_of() -> torch.Tensor:  # the step losses stage2.pretrain and stage3.finetune train on
         if stage == "pretrain":
             return pretrain_step_loss(forward, batch, next(turn), LABELS, model.targets, model.cfg.task)[0]
-        targets = finetune_targets(model) if stage == "finetune" else []
-        return finetune_step_loss(forward, batch, next(turn), LABELS, targets, model.cfg)[0]
+        return finetune_step_loss(forward, batch, next(turn), LABELS, ft_targets, model.cfg)[0]
 
     def step() -> None:
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=mode == "bf16"):

@@ -215,7 +215,6 @@ def test_tiny_model_overfits_one_batch(text_dir):
     assert act_logs["l1_arm"] < 0.05 and act_logs["bce_gripper"] < 0.5, act_logs
 
 
-
 def test_finetune_step_loss_weighs_the_latent_loss_and_turns_targets_by_step(text_dir):
     """Stage 3's step loss (the one `finetune` and benchmarks/bench_cpu_modes.py train on) is
     latent_weight x the latent loss of targets[step % len] + the action loss; no targets: actions only."""
