@@ -16,7 +16,8 @@ is the median over rounds, the ratio is eager's median over the mode's.
     compile-encoder torch.compile of the conv front end only
     compile         torch.compile of the whole policy forward
     bf16            forward and loss under torch.autocast("cpu", bfloat16) (oneDNN's bf16 kernels
-                    where the CPU has avx512_bf16 / AMX); weights and AdamW stay float32
+                    where the CPU has avx512_bf16 / AMX); weights and AdamW stay float32. On a CPU
+                    without bf16 kernels (AVX2 only; the header says) it is emulated: 0.09-0.11x
 
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_cpu_modes.py [--preset cpu_long] [--rounds 5]
         [--stage none|pretrain|finetune]
@@ -36,7 +37,7 @@ import torch
 
 from unilact.config import load_config
 from unilact.models.policy import policy_for_preset
-from unilact.train.loop import configure_optimizer
+from unilact.train.loop import configure_optimizer, cpu_has_bf16_kernels
 from unilact.train.stage2 import pretrain_step_loss
 from unilact.train.stage3 import finetune_step_loss, finetune_targets
 
@@ -110,7 +111,8 @@ def main() -> None:
     b = args.batch_size or cfg.finetune.batch_size
     what = {"none": "no-latent stage 3", "pretrain": "latent stage 2", "finetune": "latent stage 3"}[args.stage]
     print(f"preset {args.preset}, {what}, batch {b}, {torch.get_num_threads()} torch thread(s), "
-          f"torch {torch.__version__}")  # fmt: skip
+          f"torch {torch.__version__}, CPU {torch.backends.cpu.get_cpu_capability()}, "
+          f"bf16 kernels {'yes' if cpu_has_bf16_kernels() else 'no (bf16 is emulated)'}")  # fmt: skip
     steps, warm = {}, {}
     for m in modes:
         fn = build(args.preset, args.overrides, m, b, args.stage)

@@ -142,9 +142,11 @@ def test_no_latent_queries_alone_equal_the_full_masked_pass(text_dir, context):
         torch.testing.assert_close(out["arm"], ref["arm"], rtol=1e-5, atol=1e-6)
         torch.testing.assert_close(out["gripper"], ref["gripper"], rtol=1e-5, atol=1e-6)
     with torch.no_grad():
-        model.action_queries[:, 0] += 1.0  # the first query is seen by every later one (causal)
+        # the first query is seen by every later one (causal); a random direction, since a constant
+        # shift of every channel is what the first LayerNorm removes (moved == ref up to rounding)
+        model.action_queries[:, 0] += torch.randn(model.action_queries.shape[-1], generator=torch.Generator().manual_seed(0))
     moved = model(rgb, texts, None, None, True)["arm"]
-    assert not torch.allclose(moved[:, 1:], ref["arm"][:, 1:])
+    assert (moved[:, 1:] - ref["arm"][:, 1:]).abs().max() > 1e-3  # well beyond rounding
 
 
 @pytest.mark.parametrize("source", ["labels", "predicted"])

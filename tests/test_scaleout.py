@@ -11,7 +11,8 @@ from safetensors.torch import load_file
 
 from test_policy import stage_cfg
 from test_stage1 import _free_port
-from unilact.config import load_config
+from unilact.config import TrainConfig, load_config
+from unilact.train import loop
 from unilact.train.loop import NonFiniteLoss
 from unilact.train.stage3 import finetune
 
@@ -126,6 +127,34 @@ def test_bf16_autocast_on_cpu_trains_with_finite_losses(bundle, tmp_path, monkey
     losses = [x["train/loss"] for x in lines if "train/loss" in x]
     assert len(losses) == 3 and all(np.isfinite(losses)), losses
     assert dtypes[:3] == [torch.bfloat16] * 3
+
+
+class _Ones(torch.utils.data.Dataset):
+    def __len__(self):
+        return 8
+
+    def __getitem__(self, i):
+        return {"x": torch.ones(2)}
+
+
+@pytest.mark.parametrize(("precision", "kernels", "warns"), [("bf16", False, True), ("bf16", True, False),
+                                                             ("fp32", False, False)])  # fmt: skip
+def test_bf16_on_a_cpu_that_emulates_it_warns_naming_the_key(tmp_path, monkeypatch, caplog, precision, kernels,
+                                                             warns):  # fmt: skip
+    """On an AVX2-only CPU bf16 autocast ran 10x slower than fp32 (docs/policy.md): the loop says so, once."""
+    monkeypatch.setattr(loop, "cpu_has_bf16_kernels", lambda: kernels)
+
+    def step_loss(model, batch, step):
+        loss = model(batch["x"]).float().pow(2).mean()
+        return loss, {"loss": loss.item()}
+
+    cfg = TrainConfig(steps=3, batch_size=4, warmup_steps=1, eval_every=100, ckpt_every=100, precision=precision)
+    with caplog.at_level("WARNING", logger="unilact.train.loop"):
+        loop.train(torch.nn.Linear(2, 1), _Ones(), cfg, tmp_path, step_loss, progress=False)
+    warned = [r.getMessage() for r in caplog.records if "without bf16 kernels" in r.getMessage()]
+    assert len(warned) == int(warns), warned
+    if warns:
+        assert "precision=fp32" in warned[0] and torch.backends.cpu.get_cpu_capability() in warned[0]
 
 
 def test_nan_loss_stops_the_run_naming_the_step(bundle, tmp_path, monkeypatch):

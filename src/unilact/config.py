@@ -292,7 +292,8 @@ class TrainConfig:
     batches per step; lr / weight_decay / warmup_steps: AdamW with linear warm-up then cosine
     decay to lr * min_lr_ratio; grad_clip: max global grad norm (applied after backward);
     eval_every / ckpt_every / log_every: in steps; seed; precision: `fp32` or `bf16` (autocast;
-    on a GPU, or a CPU with bf16 kernels: 1.6x samples/s on this project's CPU, docs/policy.md);
+    on a GPU, or a CPU with bf16 kernels: 1.6x samples/s on an EPYC with avx512_bf16, 10x slower on an
+    AVX2-only one, which the loop warns of; docs/policy.md);
     compile: torch.compile. (The held-out episodes are the dataset's, `data.holdout`.)
     demos_per_task (stage 3 only, `finetune.demos_per_task`): keep at most this many training demo
     episodes per seen task (None: all); the kept ones are the first of one fixed order per task

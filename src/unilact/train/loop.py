@@ -3,7 +3,8 @@
 A stage gives `train` a model whose `step_loss(batch)` returns (loss, logs), a Dataset, and hooks
 for evaluation and saving. The loop owns: the deterministic data order (a permutation per epoch
 from the seed, sharded over ranks), AdamW with warm-up + cosine decay, gradient accumulation,
-clipping after backward, non-finite loss detection, bf16 autocast on GPU, metrics.jsonl +
+clipping after backward, non-finite loss detection, bf16 autocast (a warning on a CPU that only emulates
+bf16, where it is ~10x slower than fp32), metrics.jsonl +
 TensorBoard, and checkpoints that resume the same run (model, optimiser, step, RNG states).
 """
 
@@ -245,6 +246,28 @@ class MetricsLog:
             self.writer.close()
 
 
+def cpu_has_bf16_kernels() -> bool:
+    """Whether oneDNN has bf16 kernels on this CPU (x86 with AVX-512, or Arm with bf16). Without them
+    bf16 autocast emulates every product: a cpu_long training step ran 10x slower than in fp32 on an
+    AVX2-only EPYC (benchmarks/bench_cpu_modes.py; docs/policy.md, "bf16 on a CPU without bf16
+    kernels"), where one with `avx512_bf16` ran it 1.6-1.8x faster."""
+    try:
+        return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+    except (AttributeError, RuntimeError):  # a build without oneDNN: no CPU bf16 kernels either
+        return False
+
+
+def warn_if_bf16_is_emulated(device: torch.device, precision: str) -> bool:
+    """Log a warning (and return True) when bf16 autocast would run on a CPU without bf16 kernels."""
+    if precision != "bf16" or device.type != "cpu" or cpu_has_bf16_kernels():
+        return False
+    log.warning(
+        "precision=bf16 on a CPU without bf16 kernels (torch reports %s): autocast emulates bf16 here, "
+        "about 10x slower than fp32; pass SECTION.precision=fp32 (lam_train, pretrain or finetune) unless you "
+        "want bf16's numerics", torch.backends.cpu.get_cpu_capability())
+    return True
+
+
 def _finite_everywhere(loss: torch.Tensor, world: int) -> bool:
     bad = (~torch.isfinite(loss.detach())).float().reshape(1)
     if world > 1:
@@ -286,6 +309,7 @@ def train(
     train_model = torch.compile(ddp) if cfg.compile else ddp
     metrics = MetricsLog(run_dir, step)
     autocast = torch.autocast(device.type, dtype=torch.bfloat16, enabled=cfg.precision == "bf16")
+    warn_if_bf16_is_emulated(device, cfg.precision)
     bar = tqdm(total=cfg.steps, initial=step, desc=run_dir.name, unit="step", disable=not (progress and is_main()),
                dynamic_ncols=True)  # fmt: skip
     t0, seen = time.perf_counter(), 0
