@@ -17,7 +17,7 @@ is the median over rounds, the ratio is eager's median over the mode's.
     compile         torch.compile of the whole policy forward
     bf16            forward and loss under torch.autocast("cpu", bfloat16) (oneDNN's bf16 kernels
                     where the CPU has avx512_bf16 / AMX); weights and AdamW stay float32. On a CPU
-                    without bf16 kernels (AVX2 only; the header says) it is emulated: 0.09-0.11x
+                    without bf16 kernels (AVX2 only; the header says) it is emulated: 0.07-0.11x
 
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/bench_cpu_modes.py [--preset cpu_long] [--rounds 5]
         [--stage none|pretrain|finetune]
