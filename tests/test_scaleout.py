@@ -11,6 +11,7 @@ from safetensors.torch import load_file
 
 from test_policy import stage_cfg
 from test_stage1 import _free_port
+from test_task_balance import TaskSet
 from unilact.config import TrainConfig, load_config
 from unilact.train import loop
 from unilact.train.loop import NonFiniteLoss
@@ -129,14 +130,6 @@ def test_bf16_autocast_on_cpu_trains_with_finite_losses(bundle, tmp_path, monkey
     assert dtypes[:3] == [torch.bfloat16] * 3
 
 
-class _Ones(torch.utils.data.Dataset):
-    def __len__(self):
-        return 8
-
-    def __getitem__(self, i):
-        return {"x": torch.ones(2)}
-
-
 @pytest.mark.parametrize(("precision", "kernels", "warns"), [("bf16", False, True), ("bf16", True, False),
                                                              ("fp32", False, False)])  # fmt: skip
 def test_bf16_on_a_cpu_that_emulates_it_warns_naming_the_key(tmp_path, monkeypatch, caplog, precision, kernels,
@@ -150,7 +143,7 @@ def test_bf16_on_a_cpu_that_emulates_it_warns_naming_the_key(tmp_path, monkeypat
 
     cfg = TrainConfig(steps=3, batch_size=4, warmup_steps=1, eval_every=100, ckpt_every=100, precision=precision)
     with caplog.at_level("WARNING", logger="unilact.train.loop"):
-        loop.train(torch.nn.Linear(2, 1), _Ones(), cfg, tmp_path, step_loss, progress=False)
+        loop.train(torch.nn.Linear(2, 1), TaskSet(), cfg, tmp_path, step_loss, progress=False)
     warned = [r.getMessage() for r in caplog.records if "without bf16 kernels" in r.getMessage()]
     assert len(warned) == int(warns), warned
     if warns:
