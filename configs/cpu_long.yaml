@@ -6,12 +6,17 @@
 # On one CPU thread beside another job: 88 min for the no-latent policy, about 2.5 h for a latent
 # variant (its full GPT pass; stage 2 runs at ~95 samples/s), so ~4-5 h for `unilact pipeline`
 # here; minutes of training on a GPU. It does not fit the cpu preset's hour, which stays as it is.
+# Stage 3's latent loss at weight 0.1, not the paper's 1.0 (paper_calvin keeps 1.0): at this budget
+# 1.0 costs UniLACT 16 points against no latents, 0.1 none resolvable, on two whole latent chains
+# (docs/policy.md, "Stage 3's latent weight" and "A second seed of the latent chain at weight 0.1").
+# The cpu preset keeps 1.0: at its budget the weight changes nothing (60.3% at 0.1 and at 1.0).
 extends: cpu
 data:
   augment_shift: 4
 policy:
   conv_channels: [32, 64, 64, 128]
   keypoints: 32
+  latent_weight: 0.1   # stage 3's L_latent weight; the paper's 1.0 costs 16 points here
 pretrain:
   steps: 3500
   batch_size: 64
