@@ -79,8 +79,8 @@ def test_the_long_preset_is_the_cpu_preset_at_seven_times_the_samples():
         if v != dataclasses.asdict(getattr(cpu, section))[k]
     }
     assert changed == {"data.augment_shift", "policy.conv_channels", "policy.keypoints", "policy.latent_weight",
-                       "pretrain.steps",
-                       "pretrain.batch_size", "finetune.steps", "finetune.batch_size", "eval.pipeline_episodes"}
+                       "pretrain.steps", "pretrain.batch_size", "finetune.steps", "finetune.batch_size",
+                       "eval.pipeline_episodes"}
     assert (cpu.policy.latent_weight, long.policy.latent_weight) == (1.0, 0.1)
     samples = lambda c: c.finetune.steps * c.finetune.batch_size  # noqa: E731
     assert samples(no_latent_cfg(long)) == 7 * samples(no_latent_cfg(cpu)) == 896_000
