@@ -158,6 +158,10 @@ def test_the_study_schedules_one_lam_per_mode_and_one_pretraining_per_seed(tmp_p
     assert [stages[stages.index(n) + 1] for n in stages if n.startswith("pretrain-")] == [
         "transfer-unilact-s0", "transfer-rgb-s0", "transfer-unilact-s1", "transfer-rgb-s1"]  # fmt: skip
     assert [n for n in stages if n.startswith("eval-")] == [f"eval-{c.name}" for c in cells]
+    # each latent policy's oracle-plan diagnostic right after its fine-tuning; none for the no-latent ones
+    after = {n: stages[stages.index(n) + 1] for n in stages if n.startswith("finetune-")}
+    assert all(nxt == f"oracle-plan-{n.removeprefix('finetune-')}" for n, nxt in after.items() if "-none" not in n)
+    assert not any(n.startswith("oracle-plan-none") for n in stages)
     assert "finetune-none-ft-alldemos-s1" in stages and not any(n.startswith("pretrain-none") for n in stages)
     assert not tmp_path.joinpath("config.yaml").exists()  # building (e.g. --list) writes nothing
 
@@ -218,7 +222,7 @@ def test_a_cell_recorded_before_a_key_existed_matches_at_that_keys_default(tmp_p
 def fake_stages(monkeypatch):
     """Every stage function of the study replaced by one that writes what the next stage reads."""
     from unilact import pipeline
-    from unilact.eval import latent_transfer
+    from unilact.eval import latent_transfer, oracle_plan
     from unilact.sim import collect
     from unilact.train import stage1, stage2, stage3
 
@@ -245,7 +249,14 @@ def fake_stages(monkeypatch):
         (results / "transfer" / f"{name}.json").write_text(json.dumps({"seen": group, "unseen": None}))
         calls.append(("transfer", name))
 
+    def fake_oracle_plan(run, results, name):
+        route = {"windows": 8, "slots": 40, **{m: {"l1_arm": 0.1 * (i + 1)} for i, m in enumerate(oracle_plan.MODES)}}
+        (results / "oracle-plan").mkdir(parents=True, exist_ok=True)
+        (results / "oracle-plan" / f"{name}.json").write_text(json.dumps({"seen": route, "unseen": None}))
+        calls.append(("oracle-plan", name))
+
     monkeypatch.setattr(latent_transfer, "export_transfer", fake_transfer)
+    monkeypatch.setattr(oracle_plan, "export_oracle_plan", fake_oracle_plan)
     monkeypatch.setattr(collect, "collect", lambda *a, **k: calls.append(("collect",)))
     monkeypatch.setattr(stage1, "train_lam", lambda data, run, cfg, progress: calls.append(("lam", cfg.lam.mode)))
     monkeypatch.setattr(stage1, "ensure_labels", lambda *a, **k: None)
@@ -288,6 +299,9 @@ def test_a_study_exports_each_cell_and_reports_partial_results_as_partial(tmp_pa
     assert s["unseen_successes"]["none"]["all"]["1"]["drawer-close-v3"][1] == 20
     assert "| UniLACT (UniLARN latents), seed 1 | seen tasks | 8 | 0.500 | 0.750 | 0.250 | 0.125 |" in text
     assert "| RGB-only latents (Moto-style), seed 0 | unseen tasks | 0 | – |" in text
+    assert "| unilact-1demos-s0 | seen tasks | 8 | 0.1000 | 0.2000 | 0.3000 | 0.4000 |" in text  # the oracle plan
+    assert "| rgb-alldemos-s1 | unseen tasks | 0 | – | – | – | – |" in text
+    assert ("oracle-plan", "unilact-1demos-s0") in fake_stages and not any(c[1:] == ("none-1demos-s0",) for c in fake_stages)
     assert (tmp_path / "s" / "report.md").read_text() == text
     assert load_config(str(results / "config.yaml")).study == study_config(cfg).study  # the report's own preset
     with pytest.raises(ConfigError, match="its finished cells were copied into"):  # its skipped evals would never reach it
@@ -353,7 +367,8 @@ def test_study_list_on_the_command_line(tmp_path, capsys):
 
     assert main(["study", "--preset", "cpu", "--out", str(tmp_path / "s"), "--list"]) == 0
     out = capsys.readouterr().out
-    assert "24 cells, 0 finished" in out and "[66/66] report" in out and "transfer-unilact-s2" in out  # + 6 transfers
+    assert "24 cells, 0 finished" in out and "[78/78] report" in out and "transfer-unilact-s2" in out  # + 6 transfers
+    assert "oracle-plan-rgb-10demos-s1" in out  # + 12 oracle plans (the latent cells)
     assert main(["study", "--preset", "cpu", "--out", str(tmp_path / "s"), "study.seed=1", "--list"]) == 2
 
 

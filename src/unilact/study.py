@@ -31,6 +31,7 @@ from unilact.atomic import write_json_atomic
 from unilact.config import STUDY_VARIANTS, Config, dump_yaml, policy_head_line, settings_dict
 from unilact.errors import ConfigError
 from unilact.eval.latent_transfer import load_transfers, transfer_markdown
+from unilact.eval.oracle_plan import load_oracle_plans, oracle_plan_markdown
 from unilact.eval.study_stats import COVERS
 from unilact.eval.study_stats import percent as _pct
 from unilact.eval.study_stats import seed_mean_text as _interval
@@ -252,6 +253,7 @@ def build_study(out: str | Path, cfg: Config, results: str | Path | None = None,
     """The study as pipeline stages, less every cell already finished in `results` (default `out`)
     and every stage that only finished cells need."""
     from unilact.eval.latent_transfer import export_transfer
+    from unilact.eval.oracle_plan import export_oracle_plan
     from unilact.pipeline import evaluate_stage
     from unilact.sim.collect import collect
     from unilact.train.stage2 import pretrain
@@ -278,6 +280,8 @@ def build_study(out: str | Path, cfg: Config, results: str | Path | None = None,
                   lambda c=c, i=init: export_transfer(i, results, f"{c.variant}-s{c.seed}"))  # fmt: skip
         p.add(f"finetune-{c.name}", lambda r=run, cc=cc, i=init: finetune(data, r / "finetune", cc, init=i,
                                                                           progress=progress))  # fmt: skip
+        if c.lam_mode:  # its actions on held-out windows from its own latents, the LAM's (oracle plan), none
+            p.add(f"oracle-plan-{c.name}", lambda r=run, c=c: export_oracle_plan(r / "finetune", results, c.name))
 
         def export(c=c, r=run):
             export_cell(p, r, results, c, cell_settings(cfg, c))
@@ -463,6 +467,7 @@ def write_study_report(out: Path, cfg: Config, results: Path | None = None) -> P
     summary["stage_seconds"] = {k: v["seconds"] for k, v in times.items()}
     summary["busy_wall_seconds"] = busy_wall_seconds(times)
     summary["latent_transfer"] = load_transfers(results)
+    summary["oracle_plan"] = load_oracle_plans(results)
     text = study_markdown(cfg, summary)
     for folder in dict.fromkeys([out, results]):
         folder.mkdir(parents=True, exist_ok=True)
@@ -584,6 +589,7 @@ def study_markdown(cfg: Config, s: dict) -> str:
     lines += _protocol_lines(cfg, s) + _success_lines(cfg, s) + _comparison_lines(cfg, s) + _sigma_lines(cfg, s)
     lines += _unseen_lines(cfg, s)
     lines += transfer_markdown(s.get("latent_transfer") or {}, {v: variant_label(cfg, v) for v in cfg.study.variants})
+    lines += oracle_plan_markdown(s.get("oracle_plan") or {})
     lines += ["## Plots", "", "![success vs demos per task](success_vs_demos.png)", "",
               "![per-task paired differences](per_task.png)", ""]  # fmt: skip
     lines += _cost_lines(cfg, s) + _missing_lines(s)
