@@ -153,6 +153,14 @@ def cmd_eval(args) -> int:
     return 0
 
 
+def cmd_export_lerobot(args) -> int:
+    from unilact.export_lerobot import export_lerobot
+
+    out = export_lerobot(args.run, args.out, image_key=args.image_key, n_action_steps=args.n_action_steps)
+    print(f"{out}: LeRobot policy folder; lerobot-eval --policy.path={out} (docs/lerobot.md)")
+    return 0
+
+
 def cmd_ablate(args) -> int:
     from unilact.ablate import build_ablation
     from unilact.errors import ConfigError
@@ -516,6 +524,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--n-boot", type=int, default=10_000, help="bootstrap replicates (default 10000)")
     p.add_argument("--boot-seed", type=int, default=0, help="bootstrap RNG seed (the report is deterministic)")
     p.set_defaults(func=cmd_compare)
+
+    p = sub.add_parser("export-lerobot", help="write a fine-tuned run as a LeRobot policy folder (needs the "
+                       "lerobot_policy_unilact plugin; docs/lerobot.md)")  # fmt: skip
+    p.add_argument("run", help="a `unilact finetune` run directory")
+    p.add_argument("out", help="the LeRobot policy folder to write (must not exist or be empty)")
+    p.add_argument("--image-key", help="the camera feature the policy reads (default: the run's dataset's RGB camera)")
+    p.add_argument("--n-action-steps", type=int, help="actions executed per chunk (default: the whole chunk)")
+    p.set_defaults(func=cmd_export_lerobot)
 
     p = sub.add_parser("info", help="model sizes (trainable / frozen parameters) of a preset, or of a trained policy")
     p.add_argument("--policy", help="a `pretrain` / `finetune` run directory: its sizes and the data it used")

@@ -58,7 +58,11 @@ VIEWS = {
 # Built-in fixed cameras that render upside-down and need a 180 degree turn.
 _FLIPPED = {"corner", "corner2", "corner3", "corner4"}
 BUILTIN_CAMERAS = ("corner", "corner2", "corner3", "corner4", "topview", "behindGripper", "gripperPOV")
-CAMERAS = tuple(VIEWS) + BUILTIN_CAMERAS
+# The view LeRobot's Meta-World env renders (lerobot/envs/metaworld.py, docs/lerobot.md): the built-in
+# corner2 camera moved to this position, frames turned upright.
+LEROBOT_CAMERA = "corner2_lerobot"
+LEROBOT_CORNER2_POS = (0.75, 0.075, 0.7)
+CAMERAS = tuple(VIEWS) + BUILTIN_CAMERAS + (LEROBOT_CAMERA,)
 
 
 def resolve_tasks(spec: str | list[str] | tuple[str, ...]) -> list[str]:
@@ -90,7 +94,8 @@ class RGBDCamera:
     """One-pass RGB + metric depth of one camera: renders RGB, then reads the same frame's z-buffer.
 
     Multisampling is switched off before the context is created (with it on, same-frame depth was
-    wrong by tens of metres), and shadows / reflections are off (3x faster, no visible loss at 128 px).
+    wrong by tens of metres), and shadows / reflections are off (3x faster, no visible loss at 128 px)
+    except in LeRobot's view, which renders them.
     """
 
     def __init__(self, model: mujoco.MjModel, camera: str, size: int):
@@ -107,7 +112,9 @@ class RGBDCamera:
                 "Import unilact before mujoco (or set MUJOCO_GL=egl / osmesa), and install the GL "
                 "packages with scripts/setup.sh"
             ) from None
-        self.flip = camera in _FLIPPED
+        self.flip = camera in _FLIPPED or camera == LEROBOT_CAMERA
+        # LeRobot's renderer keeps MuJoCo's shadows and reflections: so does its view here
+        self.effects = camera == LEROBOT_CAMERA
         self.camera = mujoco.MjvCamera()
         if camera in VIEWS:
             view = VIEWS[camera]
@@ -117,8 +124,11 @@ class RGBDCamera:
             self.camera.azimuth = view.azimuth
             self.camera.elevation = view.elevation
         else:
+            fixed = "corner2" if camera == LEROBOT_CAMERA else camera
             self.camera.type = mujoco.mjtCamera.mjCAMERA_FIXED
-            self.camera.fixedcamid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, camera)
+            self.camera.fixedcamid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, fixed)
+            if camera == LEROBOT_CAMERA:  # only rendering reads a camera's pose: the dynamics are unchanged
+                model.cam_pos[self.camera.fixedcamid] = LEROBOT_CORNER2_POS
         extent = model.stat.extent
         self.near = np.float32(model.vis.map.znear * extent)
         self.far = np.float32(model.vis.map.zfar * extent)
@@ -129,8 +139,8 @@ class RGBDCamera:
         """-> rgb (H, W, 3) uint8, depth (H, W) float32 metres, both of the same rendered frame."""
         r = self.renderer
         r.update_scene(data, camera=self.camera)
-        r.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
-        r.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
+        r.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = int(self.effects)
+        r.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = int(self.effects)
         # One render, one read of both buffers (what `mujoco.Renderer.render` does for one of them).
         if r._gl_context:
             r._gl_context.make_current()

@@ -1,0 +1,122 @@
+"""`--policy.type=unilact`: a UniLACT GPT policy inside LeRobot (docs/lerobot.md).
+
+The architecture is never set here: it is the one of the UniLACT run the policy starts from,
+`run` (a `unilact finetune` output, or a `unilact pretrain` output whose GPT is kept and whose
+action head starts new). A saved policy carries that run inside its folder (`unilact/`), so
+`--policy.path` needs nothing else.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+from lerobot.configs.policies import PreTrainedConfig
+from lerobot.configs.types import FeatureType
+from lerobot.optim.optimizers import AdamWConfig
+from lerobot.optim.schedulers import CosineDecayWithWarmupSchedulerConfig
+
+from unilact.errors import ConfigError
+from unilact.lerobot_batch import choose_image_key
+
+
+@PreTrainedConfig.register_subclass("unilact")
+@dataclass
+class UniLACTConfig(PreTrainedConfig):
+    """run: the UniLACT run directory to start from (required for a new policy).
+    image_key: the RGB camera the policy reads (None: the dataset's only RGB camera); in LeRobot's
+        own Meta-World env that frame is `observation.image`: map it with --rename_map.
+    chunk_size: actions per prediction, k (None: the run's `data.action_chunk`; must equal it).
+    n_action_steps: actions of each chunk executed before predicting again (None: all k, as
+        `unilact eval`'s default `eval.execute`).
+    decode: decode the latent tokens before acting (None: when the policy has latents and its
+        action queries were trained to read them, i.e. not after fine-tuning a `pretrain` run here,
+        where no latent labels reach the loss).
+    augment_shift: stage 3's random shift in pixels (None: the run's `data.augment_shift`).
+    task_map: {task string LeRobot sends: the instruction given to the policy instead} (None:
+        LeRobot's Meta-World task descriptions -> our first training paraphrase of each task).
+    optimizer_* / scheduler_*: `unilact finetune`'s AdamW (betas 0.9, 0.95; decay on weight
+        matrices only) with linear warm-up and cosine decay to lr * min_lr_ratio; the cpu preset's values.
+    """
+
+    run: str | None = None
+    image_key: str | None = None
+    chunk_size: int | None = None
+    n_action_steps: int | None = None
+    decode: bool | None = None
+    augment_shift: int | None = None
+    task_map: dict[str, str] | None = None
+
+    optimizer_lr: float = 1e-3
+    optimizer_weight_decay: float = 1e-4
+    optimizer_grad_clip_norm: float = 1.0
+    scheduler_warmup_steps: int = 100
+    scheduler_decay_steps: int = 3000
+    scheduler_min_lr_ratio: float = 0.1
+
+    push_to_hub: bool = False  # LeRobot's default (True) would demand a --policy.repo_id
+
+    def __post_init__(self):
+        super().__post_init__()
+        if self.chunk_size is None and self.run is not None:
+            self.chunk_size = int(run_meta(self.run)["chunk"])
+        if self.chunk_size is not None and self.n_action_steps is None:
+            self.n_action_steps = self.chunk_size
+        if self.chunk_size is not None and not 1 <= self.n_action_steps <= self.chunk_size:
+            raise ConfigError(f"n_action_steps={self.n_action_steps} must be in 1..chunk_size={self.chunk_size}")
+        if self.task_map is None:
+            self.task_map = lerobot_metaworld_task_map()
+        if self.n_obs_steps != 1:
+            raise ConfigError(f"n_obs_steps={self.n_obs_steps}: a UniLACT policy reads the current frame only")
+
+    def validate_features(self) -> None:
+        """Keep the one camera the policy reads among the inputs (the error names a missing key)."""
+        if not self.input_features:
+            raise ConfigError("input_features is empty: build the policy from a dataset or an env")
+        shapes = {k: tuple(ft.shape) for k, ft in self.input_features.items() if ft.type is FeatureType.VISUAL}
+        self.image_key = choose_image_key(shapes, self.image_key)
+        self.input_features = {self.image_key: self.input_features[self.image_key]}
+        if "action" not in (self.output_features or {}):
+            raise ConfigError(f"output_features has no 'action' (it has {sorted(self.output_features or {})})")
+
+    def get_optimizer_preset(self) -> AdamWConfig:
+        return AdamWConfig(lr=self.optimizer_lr, betas=(0.9, 0.95), weight_decay=self.optimizer_weight_decay,
+                           grad_clip_norm=self.optimizer_grad_clip_norm)  # fmt: skip
+
+    def get_scheduler_preset(self) -> CosineDecayWithWarmupSchedulerConfig:
+        return CosineDecayWithWarmupSchedulerConfig(
+            num_warmup_steps=self.scheduler_warmup_steps, num_decay_steps=self.scheduler_decay_steps,
+            peak_lr=self.optimizer_lr, decay_lr=self.optimizer_lr * self.scheduler_min_lr_ratio)  # fmt: skip
+
+    @property
+    def observation_delta_indices(self) -> None:
+        return None
+
+    @property
+    def action_delta_indices(self) -> list[int]:
+        if self.chunk_size is None:
+            raise ConfigError("set --policy.run (a UniLACT run) or --policy.chunk_size")
+        return list(range(self.chunk_size))
+
+    @property
+    def reward_delta_indices(self) -> None:
+        return None
+
+
+def run_meta(run: str | Path) -> dict:
+    """A UniLACT run's config.json (`train.stage2.read_policy_meta`: the error names the file)."""
+    from unilact.train.stage2 import read_policy_meta
+
+    return read_policy_meta(run)
+
+
+
+def lerobot_metaworld_task_map() -> dict[str, str]:
+    """LeRobot's Meta-World descriptions (envs/metaworld_config.json) -> our instructions."""
+    import json
+    from importlib.resources import files
+
+    from unilact.lerobot_batch import metaworld_task_map
+
+    config = json.loads(files("lerobot.envs").joinpath("metaworld_config.json").read_text())
+    return metaworld_task_map(config["TASK_DESCRIPTIONS"])
