@@ -8,7 +8,8 @@
 #   scripts/check_paper_preset.sh runs/paper-check # kept: logs/, runs, paper_preset_check.json
 #   THREADS=1 scripts/check_paper_preset.sh        # OMP_NUM_THREADS of every stage (default 2)
 #
-# About 20 minutes on 2 cores; peak RSS ~7 GB (one ViT-L pass with a stage-1 step), ~6 GB of disk.
+# 64.5 min with one thread on a busy 2-core CPU (docs/gpu.md has its figures); peak RSS 5.6 GB
+# (a stage-1 step), about 33 GB of disk at the peak (the training checkpoints hold AdamW's state).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 python="${PYTHON:-}"

@@ -1,5 +1,5 @@
 """The paper presets at their real shapes through the CLI (scripts/check_paper_preset.sh): every
-stage of paper, paper_calvin and paper_oxe finishes. About 20 minutes on 2 cores, ~7 GB of RAM."""
+stage of paper, paper_calvin and paper_oxe finishes. About an hour on one thread of a busy 2-core CPU; peak RSS 5.6 GB, ~33 GB of disk."""
 
 import importlib.util
 from pathlib import Path
