@@ -24,4 +24,4 @@ libero: setup
 	@scripts/setup_libero.sh
 
 lint: setup
-	.venv/bin/ruff check src tests benchmarks scripts examples experiments
+	.venv/bin/ruff check src tests benchmarks scripts examples experiments plugins
