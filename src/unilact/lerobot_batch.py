@@ -37,8 +37,8 @@ def choose_image_key(features: dict[str, tuple], wanted: str | None) -> str:
     rgb = [k for k, shape in features.items() if is_rgb_key(k, shape)]
     if wanted is not None:
         if wanted not in features:
-            raise ConfigError(f"image_key {wanted!r} is not a feature of the dataset / env; its RGB cameras: {rgb}, "
-                              f"every feature: {sorted(features)}")  # fmt: skip
+            raise ConfigError(f"image_key {wanted!r} is not an image feature of the dataset / env; its RGB cameras: "
+                              f"{rgb}, its image features: {sorted(features)}")  # fmt: skip
         return wanted
     if len(rgb) != 1:
         raise ConfigError(f"image_key is unset and the features hold {len(rgb)} RGB cameras {rgb}; name one with "

@@ -1,0 +1,108 @@
+#!/usr/bin/env bash
+# UniLACT as a LeRobot policy, end to end in LeRobot's own commands (docs/lerobot.md).
+#
+#   scripts/check_lerobot_plugin.sh            # venv in .lerobot-venv/, work files in a temp dir
+#
+#   UNILACT_LEROBOT_VENV   where LeRobot's venv lives (default .lerobot-venv; reused when its
+#                          packages match, so only the first run installs ~7 GB of CUDA torch)
+#   UNILACT_LEROBOT_OUT    where the dataset, runs and logs go (default: a temp dir, removed)
+#
+# The venv holds lerobot==0.4.4 (the newest release for Python 3.11) with torch 2.9.1 and
+# torchvision 0.24.1, then unilact and plugins/lerobot_policy_unilact installed editable against
+# a constraints file of what LeRobot installed (so pip changes none of it; transformers < 5 keeps
+# huggingface-hub inside LeRobot's pin). Our side (.venv, from `make setup`) collects the data
+# and trains the run to start from. The checks, each fatal:
+#   1. a 6-episode collection in LeRobot's view (camera corner2_lerobot) and a short
+#      `unilact finetune`; `unilact export-lerobot` of it acts exactly as Policy.from_pretrained;
+#   2. `lerobot-train --policy.type=unilact` for a few hundred steps: its loss falls, and the
+#      saved policy acts in LeRobot exactly as Policy.from_pretrained(OUT/unilact) does;
+#   3. the same command naming a camera the dataset lacks fails, and the error names that key;
+#   4. `lerobot-eval` runs the trained policy in LeRobot's Meta-World env, 2 episodes of 2 tasks.
+# Exit 0 only if every check holds.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+venv="${UNILACT_LEROBOT_VENV:-.lerobot-venv}"
+lerobot_packages=(lerobot==0.4.4 torch==2.9.1 torchvision==0.24.1)
+stamp="$venv/.unilact-lerobot"
+want="${lerobot_packages[*]}"
+start=$(date +%s)
+if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
+  python_bin="${PYTHON:-$(command -v python3.11 || command -v python3)}"
+  if [ ! -x "$venv/bin/lerobot-train" ] || ! "$venv/bin/python" -c "import lerobot, torch" 2> /dev/null; then
+    echo "lerobot: building $venv with ${lerobot_packages[*]} (first run: several GB)"
+    rm -rf "$venv"
+    "$python_bin" -m venv "$venv"
+    if ! "$venv/bin/pip" install -q "${lerobot_packages[@]}" > "$venv/pip.log" 2>&1; then
+      tail -n 20 "$venv/pip.log"
+      echo "lerobot: pip install failed (whole log: $venv/pip.log)" >&2
+      exit 1
+    fi
+  fi
+  "$venv/bin/pip" freeze | grep -v -e '^-e' -e '^unilact' -e '^lerobot_policy_unilact' > "$venv/constraints.txt"
+  echo "transformers<5" >> "$venv/constraints.txt"
+  if ! "$venv/bin/pip" install -q -c "$venv/constraints.txt" -e . -e plugins/lerobot_policy_unilact >> "$venv/pip.log" 2>&1; then
+    tail -n 20 "$venv/pip.log"
+    echo "lerobot: installing unilact and the plugin failed (whole log: $venv/pip.log)" >&2
+    exit 1
+  fi
+  echo "$want" > "$stamp"
+fi
+"$venv/bin/python" -c "import importlib.metadata as m; print('lerobot:', *(f'{p}=={m.version(p)}' for p in ('lerobot', 'torch', 'metaworld', 'unilact', 'lerobot_policy_unilact')))"
+
+[ -x .venv/bin/unilact ] || scripts/setup.sh
+if [ -n "${UNILACT_LEROBOT_OUT:-}" ]; then
+  work="$UNILACT_LEROBOT_OUT"
+  mkdir -p "$work"
+else
+  work="$(mktemp -d)"
+  trap 'rm -rf "$work"' EXIT
+fi
+rm -rf "$work/ds" "$work/ds.cache" "$work/run" "$work/export" "$work/train" "$work/bad" "$work/eval"
+export OMP_NUM_THREADS="${OMP_NUM_THREADS:-1}" MUJOCO_GL="${MUJOCO_GL:-egl}"
+# offline and with its own cache: everything comes from the folders, never from the hub
+export HF_HUB_OFFLINE=1 HF_HOME="$work/hf"
+check="$venv/bin/python scripts/lerobot_plugin_check.py"
+cam=observation.images.corner2_lerobot
+
+# 1. our collection in LeRobot's view, a short fine-tuning run, its export
+.venv/bin/unilact collect --out "$work/ds" --tasks push,drawer-open --episodes-per-task 3 --workers 1 --seed 0 \
+  --camera corner2_lerobot --quiet 'collect.seen_tasks=[push,drawer-open]' collect.demo_fraction=1.0 \
+  collect.rgb_format=image  # PNG frames: no video decoder needed (torchcodec wants FFmpeg's libraries)
+.venv/bin/unilact finetune --dataset "$work/ds" --out "$work/run" --steps 20 --quiet \
+  finetune.eval_every=20 finetune.ckpt_every=20 > "$work/finetune.log" 2>&1 || { tail -n 20 "$work/finetune.log"; exit 1; }
+"$venv/bin/unilact" export-lerobot "$work/run" "$work/export"
+$check same "$work/export" "$work/ds"
+
+# 2. lerobot-train from that run
+train_args=(--policy.type=unilact --policy.run="$work/run" --policy.device=cpu
+  --dataset.repo_id=local/unilact-check --dataset.root="$work/ds" --dataset.video_backend=pyav
+  --batch_size=8 --num_workers=0 --eval_freq=0 --wandb.enable=false)
+if ! "$venv/bin/lerobot-train" "${train_args[@]}" --steps=300 --log_freq=50 --save_freq=300 \
+  --output_dir="$work/train" > "$work/train.log" 2>&1; then
+  tail -n 30 "$work/train.log"
+  echo "lerobot: lerobot-train failed (whole log: $work/train.log)" >&2
+  exit 1
+fi
+$check loss "$work/train.log"
+trained="$work/train/checkpoints/last/pretrained_model"
+$check same "$trained" "$work/ds"
+
+# 3. a camera the dataset lacks: refused, naming the key
+if "$venv/bin/lerobot-train" "${train_args[@]}" --policy.image_key=observation.images.top --steps=1 \
+  --output_dir="$work/bad" > "$work/bad.log" 2>&1; then
+  echo "lerobot: lerobot-train accepted a dataset without observation.images.top" >&2
+  exit 1
+fi
+$check names-key "$work/bad.log" observation.images.top
+
+# 4. lerobot-eval in LeRobot's Meta-World env (its frame is observation.image)
+if ! "$venv/bin/lerobot-eval" --policy.path="$trained" --policy.device=cpu --env.type=metaworld \
+  --env.task=push-v3,drawer-open-v3 --eval.n_episodes=2 --eval.batch_size=1 \
+  --rename_map="{\"observation.image\": \"$cam\"}" --output_dir="$work/eval" > "$work/eval.log" 2>&1; then
+  tail -n 30 "$work/eval.log"
+  echo "lerobot: lerobot-eval failed (whole log: $work/eval.log)" >&2
+  exit 1
+fi
+$check eval "$work/eval"
+echo "lerobot: all checks passed in $(( $(date +%s) - start )) s; venv $(du -sh "$venv" | cut -f1)"
