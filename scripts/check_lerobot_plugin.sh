@@ -4,7 +4,7 @@
 #   scripts/check_lerobot_plugin.sh            # venv in .lerobot-venv/, work files in a temp dir
 #
 #   UNILACT_LEROBOT_VENV   where LeRobot's venv lives (default .lerobot-venv; reused when its
-#                          packages match, so only the first run installs ~7 GB of CUDA torch)
+#                          packages match, so only the first run installs the 8.7 GB venv)
 #   UNILACT_LEROBOT_OUT    where the dataset, runs and logs go (default: a temp dir, removed)
 #
 # The venv holds lerobot==0.4.4 (the newest release for Python 3.11) with torch 2.9.1 and
@@ -18,7 +18,7 @@
 #      saved policy acts in LeRobot exactly as Policy.from_pretrained(OUT/unilact) does;
 #   3. the same command naming a camera the dataset lacks fails, and the error names that key;
 #   4. `lerobot-eval` runs the trained policy in LeRobot's Meta-World env, 2 episodes of 2 tasks.
-# Exit 0 only if every check holds.
+# Exit 0 only if every check holds. Its time and figures: docs/lerobot.md.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
