@@ -83,12 +83,18 @@ def latent_transfer(pretrain_run: str | Path, max_windows: int = 512, batch_size
     names = [f"{label_set}/z_{c}" for c in model.latent.sizes]
     out = {"run": str(Path(pretrain_run)), "target": model.latent.primary, "label": label,
            "tokens_per_window": model.latent.queries}  # fmt: skip
-    for group, ids in task_split(cache.episodes, list(meta["val_episodes"])).items():
-        windows = PolicyWindows(cache, meta["chunk"], episodes=ids, labels=names) if ids else None
-        ok = windows is not None and len(windows) > 0
-        out[group] = group_accuracy(model, windows, label, max_windows, batch_size) if ok else None
-        if ok:
-            out[group]["episodes"] = len(ids)
+    groups = task_split(cache.episodes, list(meta["val_episodes"]))
+    return {**out, **per_group(cache, meta["chunk"], groups, names,
+                               lambda w: group_accuracy(model, w, label, max_windows, batch_size))}  # fmt: skip
+
+
+def per_group(cache, chunk: int, groups: dict[str, list[int]], labels: list[str], measure) -> dict:
+    """{group: measure(the group's windows) + its episode count, or None for a group without
+    windows}, over `groups` {name: episode ids} of `cache`."""
+    out = {}
+    for group, ids in groups.items():
+        windows = PolicyWindows(cache, chunk, episodes=ids, labels=labels) if ids else None
+        out[group] = {**measure(windows), "episodes": len(ids)} if windows is not None and len(windows) else None
     return out
 
 
@@ -109,22 +115,32 @@ def transfer_text(result: dict) -> list[str]:
 # ---------------------------------------------------------------- in the study's results folder
 
 
-def export_transfer(pretrain_run: str | Path, results: Path, name: str) -> Path:
-    """The diagnostic of one stage-2 run, written to results/transfer/<name>.json (kept with the
-    study's cells, so a report from committed results shows it)."""
+def save_diagnostic(results: Path, kind: str, name: str, result: dict) -> Path:
+    """A diagnostic of one run, written to results/<kind>/<name>.json (kept with the study's cells,
+    so a report from committed results shows it)."""
     from unilact.atomic import write_json_atomic
 
-    path = Path(results) / "transfer" / f"{name}.json"
-    write_json_atomic(path, latent_transfer(pretrain_run))
+    path = Path(results) / kind / f"{name}.json"
+    write_json_atomic(path, result)
     return path
+
+
+def load_diagnostics(results: Path, kind: str) -> dict[str, dict]:
+    """{name: diagnostic} of every results/<kind>/<name>.json."""
+    import json
+
+    folder = Path(results) / kind
+    return {p.stem: json.loads(p.read_text()) for p in sorted(folder.glob("*.json"))} if folder.is_dir() else {}
+
+
+def export_transfer(pretrain_run: str | Path, results: Path, name: str) -> Path:
+    """The diagnostic of one stage-2 run, written to results/transfer/<name>.json."""
+    return save_diagnostic(results, "transfer", name, latent_transfer(pretrain_run))
 
 
 def load_transfers(results: Path) -> dict[str, dict]:
     """{name: diagnostic} of every results/transfer/<name>.json."""
-    import json
-
-    folder = Path(results) / "transfer"
-    return {p.stem: json.loads(p.read_text()) for p in sorted(folder.glob("*.json"))} if folder.is_dir() else {}
+    return load_diagnostics(results, "transfer")
 
 
 def transfer_markdown(transfers: dict[str, dict], labels: dict[str, str]) -> list[str]:

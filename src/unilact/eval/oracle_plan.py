@@ -25,7 +25,7 @@ import numpy as np
 import torch
 
 from unilact.errors import UnilactError
-from unilact.eval.latent_transfer import task_split
+from unilact.eval.latent_transfer import load_diagnostics, per_group, save_diagnostic, task_split
 
 MODES = ("generated", "oracle", "blocked", "mean_action")
 
@@ -81,7 +81,6 @@ def oracle_plan(finetune_run: str | Path, max_windows: int = 512, batch_size: in
     """The diagnostic of one fine-tuned latent policy -> {"seen": {...}, "unseen": {...}, ...}: seen
     = its held-out demos, unseen = the held-out video-only-task episodes of its --init (stage-2) run
     (None where a group has no held-out episodes)."""
-    from unilact.data.windows import PolicyWindows
     from unilact.train.stage1 import ensure_labels
     from unilact.train.stage2 import load_policy, read_policy_meta
 
@@ -94,15 +93,10 @@ def oracle_plan(finetune_run: str | Path, max_windows: int = 512, batch_size: in
     if meta.get("init"):
         unseen = task_split(cache.episodes, list(read_policy_meta(meta["init"])["val_episodes"]))["unseen"]
     groups = {"seen": task_split(cache.episodes, list(meta["val_episodes"]))["seen"], "unseen": unseen}
+    groups = {g: [i for i in ids if cache.episodes[i]["has_actions"]] for g, ids in groups.items()}
     out = {"run": str(Path(finetune_run)), "target": model.latent.primary, "label_set": label_set}
-    for group, ids in groups.items():
-        ids = [i for i in ids if cache.episodes[i]["has_actions"]]
-        windows = PolicyWindows(cache, meta["chunk"], episodes=ids, labels=names) if ids else None
-        ok = windows is not None and len(windows) > 0
-        out[group] = route_errors(model, windows, label_set, max_windows, batch_size) if ok else None
-        if ok:
-            out[group]["episodes"] = len(ids)
-    return out
+    return {**out, **per_group(cache, meta["chunk"], groups, names,
+                               lambda w: route_errors(model, w, label_set, max_windows, batch_size))}  # fmt: skip
 
 
 # ---------------------------------------------------------------- in the study's results folder
@@ -110,19 +104,12 @@ def oracle_plan(finetune_run: str | Path, max_windows: int = 512, batch_size: in
 
 def export_oracle_plan(finetune_run: str | Path, results: Path, name: str) -> Path:
     """The diagnostic of one cell's policy, written to results/oracle-plan/<name>.json."""
-    from unilact.atomic import write_json_atomic
-
-    path = Path(results) / "oracle-plan" / f"{name}.json"
-    write_json_atomic(path, oracle_plan(finetune_run))
-    return path
+    return save_diagnostic(results, "oracle-plan", name, oracle_plan(finetune_run))
 
 
 def load_oracle_plans(results: Path) -> dict[str, dict]:
     """{cell name: diagnostic} of every results/oracle-plan/<name>.json."""
-    import json
-
-    folder = Path(results) / "oracle-plan"
-    return {p.stem: json.loads(p.read_text()) for p in sorted(folder.glob("*.json"))} if folder.is_dir() else {}
+    return load_diagnostics(results, "oracle-plan")
 
 
 def oracle_plan_markdown(plans: dict[str, dict]) -> list[str]:
