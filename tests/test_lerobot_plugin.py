@@ -90,3 +90,79 @@ def test_lerobot_camera_is_corner2_moved_and_upright():
         assert env.camera.flip and env.camera.effects
     finally:
         env.close()
+
+
+@pytest.mark.parametrize("mode", ["unilarn", "rgb"])  # the depth path; the RGB path (the tiny unilarn's z_rgb is constant)
+def test_batch_labels_are_the_cache_s_labels(data_and_lam, tmp_path, mode):
+    """The plugin's latent labels: the LAM run on a LeRobot batch of (o_t, o_{t+H}) pairs gives every
+    frame the label `unilact label` stored in the cache, and -1 where LeRobot padded t+H."""
+    from test_stage1 import tiny_cfg
+    from unilact.data.lerobot import LeRobotDataset
+    from unilact.data.media import depth_to_mm
+    from unilact.lerobot_labels import BatchLabeller
+    from unilact.train.stage1 import label_dataset, train_lam
+
+    dataset, lam = data_and_lam
+    if mode != "unilarn":
+        lam = train_lam(dataset, tmp_path / "lam", tiny_cfg(mode=mode, steps=3, holdout=0.0), progress=False)
+    cache = label_dataset(lam, dataset, progress=False, label_set="cached")
+    labeller = BatchLabeller(lam)
+    h = labeller.offset(cache.fps)
+    assert labeller.needs_depth == (mode == "unilarn") and h == cache.label_set("cached")["frame_offset"]
+    ep = LeRobotDataset(dataset).episode(1)  # decoded as LeRobot decodes it: RGB video, millimetre PNG
+    t = len(ep.rgb)
+    pair = np.stack([np.arange(t), np.minimum(np.arange(t) + h, t - 1)], 1)  # LeRobot clamps, then pads
+    pad = torch.from_numpy(np.stack([np.zeros(t, bool), np.arange(t) + h >= t], 1))
+    rgb = torch.from_numpy(ep.rgb[pair]).permute(0, 1, 4, 2, 3).float() / 255.0  # (T, 2, 3, H, W)
+    depth = torch.from_numpy(depth_to_mm(ep.depth, 10.0).astype(np.int16)[pair])[:, :, None]  # (T, 2, 1, H, W)
+    batch = {CAM: rgb, f"{CAM}_depth": depth, f"{CAM}_is_pad": pad, f"{CAM}_depth_is_pad": pad}
+    labels, valid = labeller(batch, CAM, f"{CAM}_depth")
+    start = cache.episodes[1]["start"]
+    assert valid.tolist() == (np.arange(t) + h < t).tolist() and valid.sum() == t - h
+    code = "depth" if mode == "unilarn" else "rgb"
+    assert len(np.unique(labels[code][valid].numpy())) > 4  # codes that vary, so agreeing means something
+    for code in labeller.code_names:
+        cached = np.asarray(cache.labels(f"cached/z_{code}"))[start : start + t]
+        assert np.array_equal(labels[code].numpy(), cached), code
+    if labeller.needs_depth:
+        with pytest.raises(ConfigError, match="depth"):
+            labeller({CAM: rgb}, CAM, None)
+    with pytest.raises(ConfigError, match="observation_delta_indices"):
+        labeller({CAM: rgb[:, 0]}, CAM, f"{CAM}_depth")
+
+
+def test_stage3_batch_takes_labels_and_the_current_frame():
+    b, k = 2, 3
+    rgb = torch.rand(b, 2, 3, 32, 32)
+    batch = {CAM: rgb, "task": ["a", "b"], "action": torch.randn(b, k, 4)}
+    labels = {"set/z_unified": torch.tensor([[1, 2], [-1, -1]])}
+    out = stage3_batch(batch, CAM, 16, ["set/z_unified"], 2, labels=labels, labelled=torch.tensor([True, False]))
+    assert torch.equal(out["rgb"], model_rgb(rgb[:, 0], 16))  # o_t, never o_{t+H}
+    assert out["targets"]["set/z_unified"] is labels["set/z_unified"]
+    assert out["latent_valid"].tolist() == [True, False]
+
+
+def test_latent_loss_resolves_its_lam_with_lerobot(tmp_path):
+    """With latents, the config asks LeRobot for (o_t, o_{t+H}) and names the LAM it labels with; a
+    missing LAM is an error naming it and the way out; no latents: the current frame only."""
+    pytest.importorskip("lerobot")
+    plugin = pytest.importorskip("lerobot_policy_unilact")
+    import json
+
+    lam, run = tmp_path / "lam", tmp_path / "run"
+    for d in (lam, run):
+        d.mkdir()
+        (d / "model.safetensors").write_bytes(b"")
+    (lam / "config.json").write_text(json.dumps({"type": "unilarn", "frame_offset": 7}))
+    meta = {"type": "unilact_policy", "chunk": 5, "latent": {"mode": "unilarn", "queries": 4, "sizes": {}}}
+    (run / "config.json").write_text(json.dumps({**meta, "lam": str(lam)}))
+    cfg = plugin.UniLACTConfig(run=str(run))
+    assert cfg.observation_delta_indices == [0, 7] and cfg.latent_loss and cfg.lam == str(lam.resolve())
+    assert plugin.UniLACTConfig(run=str(run), latent_loss=False).observation_delta_indices is None
+    (run / "config.json").write_text(json.dumps({**meta, "lam": str(tmp_path / "gone")}))
+    with pytest.raises(ConfigError, match="gone.*--policy.lam.*latent_loss=false"):
+        plugin.UniLACTConfig(run=str(run)).labelling_lam()
+    (run / "config.json").write_text(json.dumps({**meta, "latent": None}))
+    assert plugin.UniLACTConfig(run=str(run)).observation_delta_indices is None
+    with pytest.raises(ConfigError, match="no latents"):
+        plugin.UniLACTConfig(run=str(run), latent_loss=True).labelling_lam()

@@ -90,14 +90,16 @@ def image_of(batch: dict, image_key: str) -> torch.Tensor:
     if image_key not in batch:
         raise ConfigError(f"the batch has no {image_key!r} (the policy's image_key); keys: {sorted(batch)}")
     images = batch[image_key]
-    return images[:, -1] if images.ndim == 5 else images  # (B, T, 3, H, W): the current frame
+    return images[:, 0] if images.ndim == 5 else images  # (B, 2, 3, H, W) [o_t, o_{t+H}]: the current frame
 
 
 def stage3_batch(batch: dict, image_key: str, resolution: int, label_names: list[str] = (), queries: int = 0,
                  shift: int = 0, rng: np.random.Generator | None = None,
-                 task_map: dict[str, str] | None = None) -> dict:  # fmt: skip
+                 task_map: dict[str, str] | None = None, labels: dict[str, torch.Tensor] | None = None,
+                 labelled: torch.Tensor | None = None) -> dict:  # fmt: skip
     """A LeRobot training batch -> the batch `train.stage3.finetune_step_loss` takes: rgb (B, 3, S, S)
-    uint8, instruction, actions (B, k, A), action_mask (B, k), and no latent labels (every code -1,
+    uint8, instruction, actions (B, k, A), action_mask (B, k), and the latent labels: `labels`
+    {name: (B, N)} with `labelled` (B,) (`lerobot_labels.BatchLabeller`), or none (every code -1,
     latent_valid False: stage 3's loss for frames without labels, the action queries blocked from
     the latents); `label_names` / `queries`: the label arrays a latent policy reads, N codes each."""
     images = image_of(batch, image_key)
@@ -110,11 +112,14 @@ def stage3_batch(batch: dict, image_key: str, resolution: int, label_names: list
     pad = batch.get(ACTION_PAD)
     mask = torch.ones(b, k, dtype=torch.bool) if pad is None else ~pad.bool().reshape(b, k)
     device = actions.device
+    if labels is None:
+        labels = {name: torch.full((b, queries), -1, dtype=torch.long, device=device) for name in label_names}
+        labelled = torch.zeros(b, dtype=torch.bool, device=device)
     return {
         "rgb": model_rgb(images, resolution, shift, rng).to(device),
         "instruction": task_texts(batch, b, task_map),
         "actions": actions.float(),
         "action_mask": mask.to(device),
-        "latent_valid": torch.zeros(b, dtype=torch.bool, device=device),
-        "targets": {name: torch.full((b, queries), -1, dtype=torch.long, device=device) for name in label_names},
+        "latent_valid": labelled.to(device),
+        "targets": labels,
     }

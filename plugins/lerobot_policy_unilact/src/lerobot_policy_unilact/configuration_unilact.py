@@ -8,6 +8,7 @@ action head starts new). A saved policy carries that run inside its folder (`uni
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -33,6 +34,12 @@ class UniLACTConfig(PreTrainedConfig):
         action queries were trained to read them, i.e. not after fine-tuning a `pretrain` run here,
         where no latent labels reach the loss).
     augment_shift: stage 3's random shift in pixels (None: the run's `data.augment_shift`).
+    latent_loss: train stage 3's latent loss too, from labels the LAM gives each (o_t, o_{t+H}) of the
+        batch (`unilact.lerobot_labels`; None: when the run's GPT has latents). LeRobot then loads
+        every observation at t and t+H (`observation_delta_indices` [0, H]).
+    lam: the LAM run that labels (None: the one the run's labels came from, its config.json `lam`).
+    lam_offset: H in frames of the dataset (None: the LAM's own; set it for a dataset at another fps).
+    depth_key: the depth map a depth-aware LAM reads (None: `<image_key>_depth`).
     task_map: {task string LeRobot sends: the instruction given to the policy instead} (None:
         LeRobot's Meta-World task descriptions -> our first training paraphrase of each task).
     optimizer_* / scheduler_*: `unilact finetune`'s AdamW (betas 0.9, 0.95; decay on weight
@@ -46,6 +53,10 @@ class UniLACTConfig(PreTrainedConfig):
     decode: bool | None = None
     augment_shift: int | None = None
     task_map: dict[str, str] | None = None
+    latent_loss: bool | None = None
+    lam: str | None = None
+    lam_offset: int | None = None
+    depth_key: str | None = None
 
     optimizer_lr: float = 1e-3
     optimizer_weight_decay: float = 1e-4
@@ -88,9 +99,33 @@ class UniLACTConfig(PreTrainedConfig):
             num_warmup_steps=self.scheduler_warmup_steps, num_decay_steps=self.scheduler_decay_steps,
             peak_lr=self.optimizer_lr, decay_lr=self.optimizer_lr * self.scheduler_min_lr_ratio)  # fmt: skip
 
+    def labelling_lam(self, meta: dict | None = None) -> str | None:
+        """The LAM run the latent loss labels with (resolving `latent_loss`, `lam` and `lam_offset`),
+        or None when there is no latent loss. `meta`: the run's config.json (default: read it)."""
+        if self.latent_loss is False:
+            return None
+        if self.run is None:
+            raise ConfigError("set --policy.run (a UniLACT run)")
+        meta = meta or run_meta(self.run)
+        if not meta.get("latent"):
+            if self.latent_loss:
+                raise ConfigError(f"latent_loss=true, but the run {self.run} has no latents (a no-latent policy)")
+            self.latent_loss = False
+            return None
+        lam = self.lam or meta.get("lam")
+        if lam is None or not (Path(lam) / "config.json").is_file():
+            raise ConfigError(f"the latent loss labels with the LAM the run {self.run} was labelled with, {lam}, "
+                              "which is not a LAM run here: point --policy.lam at it, or train the action loss "
+                              "only with --policy.latent_loss=false")  # fmt: skip
+        self.latent_loss, self.lam = True, str(Path(lam).resolve())
+        if self.lam_offset is None:
+            self.lam_offset = int(read_json(Path(lam) / "config.json")["frame_offset"])
+        return self.lam
+
     @property
-    def observation_delta_indices(self) -> None:
-        return None
+    def observation_delta_indices(self) -> list[int] | None:
+        """[0, H] with the latent loss (the LAM labels (o_t, o_{t+H})), else the current frame only."""
+        return [0, self.lam_offset] if self.labelling_lam() else None
 
     @property
     def action_delta_indices(self) -> list[int]:
@@ -103,6 +138,13 @@ class UniLACTConfig(PreTrainedConfig):
         return None
 
 
+def read_json(path: Path) -> dict:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError) as e:
+        raise ConfigError(f"{path}: cannot read it ({e})") from None
+
+
 def run_meta(run: str | Path) -> dict:
     """A UniLACT run's config.json (`train.stage2.read_policy_meta`: the error names the file)."""
     from unilact.train.stage2 import read_policy_meta
@@ -110,10 +152,8 @@ def run_meta(run: str | Path) -> dict:
     return read_policy_meta(run)
 
 
-
 def lerobot_metaworld_task_map() -> dict[str, str]:
     """LeRobot's Meta-World descriptions (envs/metaworld_config.json) -> our instructions."""
-    import json
     from importlib.resources import files
 
     from unilact.lerobot_batch import metaworld_task_map

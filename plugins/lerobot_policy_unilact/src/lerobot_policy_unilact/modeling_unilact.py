@@ -1,7 +1,8 @@
 """UniLACTPolicy: the UniLACT GPT (`unilact.models.policy.UniLACT`) behind LeRobot's policy API.
 
     policy = UniLACTPolicy(UniLACTConfig(run="runs/finetune", ...))      # or make_policy(cfg, ds_meta)
-    loss, logs = policy.forward(batch)        # stage 3's loss (train.stage3.finetune_step_loss)
+    loss, logs = policy.forward(batch)        # stage 3's loss (train.stage3.finetune_step_loss), latent
+                                              # labels from the run's LAM (unilact.lerobot_labels)
     chunk = policy.predict_action_chunk(obs)  # (B, k, A) in dataset units, gripper as -1 / +1
     action = policy.select_action(obs)        # (B, A), one at a time from the chunk queue
 
@@ -55,8 +56,12 @@ class UniLACTPolicy(PreTrainedPolicy):
         load_weights(self.model, config.run, strict=same_shape and not new_head, leave_out=() if same_shape else ACTION_HEAD)
         if new_head:
             set_arm_stats(self.model, dataset_stats, config.run)
+        self.labeller = None  # the labelling LAM: loaded here for lerobot-train, else at the first forward
+        self.depth_metric = True
+        if dataset_meta is not None and config.labelling_lam(meta):  # resolves latent_loss, lam, lam_offset
+            self.setup_labels(dataset_meta)
         if config.decode is None:  # the action queries learn to read latents only from latent labels
-            config.decode = self.model.latent is not None and not new_head
+            config.decode = self.model.latent is not None and (not new_head or config.latent_loss is not False)
         if config.augment_shift is None:
             config.augment_shift = int(meta["data"].get("augment_shift", 0))
         dataset = getattr(dataset_meta, "root", None)
@@ -94,16 +99,53 @@ class UniLACTPolicy(PreTrainedPolicy):
 
     # ---- training
 
+    def setup_labels(self, dataset_meta=None) -> None:
+        """Load the labelling LAM; check it fits the GPT and (given LeRobot's dataset metadata) that
+        the dataset has its depth map and that H in the dataset's frames is `lam_offset`."""
+        from unilact.lerobot_labels import BatchLabeller
+
+        cfg = self.config
+        labeller = BatchLabeller(cfg.lam, self.device)
+        check_lam_fits(labeller, self.model.latent, cfg.lam)
+        if cfg.depth_key is None:
+            cfg.depth_key = f"{cfg.image_key}_depth"
+        features = getattr(dataset_meta, "features", None)
+        if features is not None:
+            if labeller.needs_depth and cfg.depth_key not in features:
+                raise ConfigError(f"the LAM {cfg.lam} reads depth and the dataset has no {cfg.depth_key!r} (its "
+                                  f"features: {sorted(features)}); name it with --policy.depth_key")  # fmt: skip
+            h = labeller.offset(dataset_meta.fps)
+            if h != cfg.lam_offset:
+                raise ConfigError(f"the LAM {cfg.lam} labels pairs {h} frames apart at this dataset's "
+                                  f"{dataset_meta.fps} fps, but lam_offset={cfg.lam_offset}: set --policy.lam_offset={h}")  # fmt: skip
+            info = (features.get(cfg.depth_key) or {}).get("info") or {}
+            self.depth_metric = bool(info.get("is_metric", True))
+        self.labeller = labeller
+
+    def latent_targets(self, batch: dict) -> tuple[list[str], int, dict | None, torch.Tensor | None]:
+        """(label names, N, labels {name: (B, N)} or None, labelled (B,) or None) for stage3_batch."""
+        if self.model.latent is None:
+            return [], 0, None, None
+        names = {c: f"{self.label_set}/z_{c}" for c in self.model.latent.sizes}
+        if self.labeller is None and self.config.labelling_lam():
+            self.setup_labels()
+        if self.labeller is None:
+            return list(names.values()), self.model.latent.queries, None, None
+        if self.labeller.device != self.device:  # LeRobot moves the policy after building it
+            self.labeller.to(self.device)
+        codes, labelled = self.labeller(batch, self.config.image_key, self.config.depth_key, self.depth_metric)
+        labels = {n: codes[c] for c, n in names.items()}
+        return list(names.values()), self.model.latent.queries, labels, labelled
+
     def forward(self, batch: dict) -> tuple[torch.Tensor, dict]:
-        """Stage 3's loss on a LeRobot batch: arm L1 + gripper BCE (+ the latent loss, which has no
-        labels here: every frame counts as one without, its action queries blocked from the latents)."""
+        """Stage 3's loss on a LeRobot batch: arm L1 + gripper BCE + the latent loss on the LAM's labels
+        of (o_t, o_{t+H}) (with `latent_loss`; without it every frame counts as one without labels,
+        its action queries blocked from the latents)."""
         rng = np.random.default_rng(self.steps) if self.training else None
         shift = self.config.augment_shift if self.training else 0
-        names, queries = [], 0
-        if self.model.latent is not None:
-            names = [f"{self.label_set}/z_{c}" for c in self.model.latent.sizes]
-            queries = self.model.latent.queries
-        b = stage3_batch(batch, self.config.image_key, self.resolution, names, queries, shift, rng, self.config.task_map)
+        names, queries, labels, labelled = self.latent_targets(batch)
+        b = stage3_batch(batch, self.config.image_key, self.resolution, names, queries, shift, rng, self.config.task_map,
+                         labels, labelled)  # fmt: skip
         b["rgb"] = b["rgb"].to(self.device)
         loss, logs = finetune_step_loss(self.model, b, self.steps, self.label_set, self.targets, self.model.cfg)
         if self.training:
@@ -156,6 +198,16 @@ def build_model(meta: dict, action_dim: int, chunk: int) -> UniLACT:
 
     latent = LatentSpec(**meta["latent"]) if meta["latent"] else None
     return UniLACT(PolicyConfig(**meta["policy"]), latent, action_dim, chunk, meta["targets"])
+
+
+def check_lam_fits(labeller, latent: LatentSpec, lam) -> None:
+    """The labelling LAM must give the codes the GPT predicts, N per frame, from codebooks of its sizes."""
+    cfg = labeller.model.cfg
+    sizes = {c: cfg.unified_codebook_size if c == "unified" else cfg.codebook_size for c in labeller.code_names}
+    wanted = dict(latent.sizes)
+    if cfg.queries != latent.queries or any(sizes.get(c) != n for c, n in wanted.items()):
+        raise ConfigError(f"the LAM {lam} gives {cfg.queries} codes per frame of {sizes}, but the policy predicts "
+                          f"{latent.queries} of {wanted}: --policy.lam must be the LAM its latents came from")  # fmt: skip
 
 
 def set_arm_stats(model: UniLACT, dataset_stats: dict | None, run) -> None:
