@@ -16,8 +16,11 @@
 #      `unilact finetune`; `unilact export-lerobot` of it acts exactly as Policy.from_pretrained;
 #   2. `lerobot-train --policy.type=unilact` for a few hundred steps: its loss falls, and the
 #      saved policy acts in LeRobot exactly as Policy.from_pretrained(OUT/unilact) does;
-#   3. the same command naming a camera the dataset lacks fails, and the error names that key;
-#   4. `lerobot-eval` runs the trained policy in LeRobot's Meta-World env, 2 episodes of 2 tasks.
+#   3. the same from a run with latents (a short LAM, `unilact finetune --lam`): the LAM labels
+#      LeRobot's (o_t, o_{t+H}) batches exactly as the cache holds them, the latent loss trains,
+#      the loss falls, and the saved policy acts as Policy.from_pretrained does;
+#   4. the same command naming a camera the dataset lacks fails, and the error names that key;
+#   5. `lerobot-eval` runs the trained policy in LeRobot's Meta-World env, 2 episodes of 2 tasks.
 # Exit 0 only if every check holds. Its time and figures: docs/lerobot.md.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -58,7 +61,8 @@ else
   work="$(mktemp -d)"
   trap 'rm -rf "$work"' EXIT
 fi
-rm -rf "$work/ds" "$work/ds.cache" "$work/run" "$work/export" "$work/train" "$work/bad" "$work/eval"
+rm -rf "$work/ds" "$work/ds.cache" "$work/run" "$work/export" "$work/train" "$work/bad" "$work/eval" \
+  "$work/lam" "$work/run-latent" "$work/train-latent"
 export OMP_NUM_THREADS="${OMP_NUM_THREADS:-1}" MUJOCO_GL="${MUJOCO_GL:-egl}"
 # offline and with its own cache: everything comes from the folders, never from the hub
 export HF_HUB_OFFLINE=1 HF_HOME="$work/hf"
@@ -75,10 +79,10 @@ cam=observation.images.corner2_lerobot
 $check same "$work/export" "$work/ds"
 
 # 2. lerobot-train from that run
-train_args=(--policy.type=unilact --policy.run="$work/run" --policy.device=cpu
+train_args=(--policy.type=unilact --policy.device=cpu
   --dataset.repo_id=local/unilact-check --dataset.root="$work/ds" --dataset.video_backend=pyav
   --batch_size=8 --num_workers=0 --eval_freq=0 --wandb.enable=false)
-if ! "$venv/bin/lerobot-train" "${train_args[@]}" --steps=300 --log_freq=50 --save_freq=300 \
+if ! "$venv/bin/lerobot-train" "${train_args[@]}" --policy.run="$work/run" --steps=300 --log_freq=50 --save_freq=300 \
   --output_dir="$work/train" > "$work/train.log" 2>&1; then
   tail -n 30 "$work/train.log"
   echo "lerobot: lerobot-train failed (whole log: $work/train.log)" >&2
@@ -88,15 +92,30 @@ $check loss "$work/train.log"
 trained="$work/train/checkpoints/last/pretrained_model"
 $check same "$trained" "$work/ds"
 
-# 3. a camera the dataset lacks: refused, naming the key
-if "$venv/bin/lerobot-train" "${train_args[@]}" --policy.image_key=observation.images.top --steps=1 \
+# 3. lerobot-train from a run with latents: the latent loss on the LAM's labels of (o_t, o_{t+H})
+.venv/bin/unilact train-lam --dataset "$work/ds" --out "$work/lam" --steps 20 --quiet \
+  lam_train.eval_every=20 lam_train.ckpt_every=20 lam_train.eval_samples=32 > "$work/lam.log" 2>&1 || { tail -n 20 "$work/lam.log"; exit 1; }
+.venv/bin/unilact finetune --dataset "$work/ds" --out "$work/run-latent" --lam "$work/lam" --steps 20 --quiet \
+  finetune.eval_every=20 finetune.ckpt_every=20 > "$work/finetune-latent.log" 2>&1 || { tail -n 20 "$work/finetune-latent.log"; exit 1; }
+$check labels "$work/run-latent" "$work/ds"
+if ! "$venv/bin/lerobot-train" "${train_args[@]}" --policy.run="$work/run-latent" --steps=200 \
+  --log_freq=50 --save_freq=200 --output_dir="$work/train-latent" > "$work/train-latent.log" 2>&1; then
+  tail -n 30 "$work/train-latent.log"
+  echo "lerobot: lerobot-train with the latent loss failed (whole log: $work/train-latent.log)" >&2
+  exit 1
+fi
+$check loss "$work/train-latent.log"
+$check same "$work/train-latent/checkpoints/last/pretrained_model" "$work/ds"
+
+# 4. a camera the dataset lacks: refused, naming the key
+if "$venv/bin/lerobot-train" "${train_args[@]}" --policy.run="$work/run" --policy.image_key=observation.images.top --steps=1 \
   --output_dir="$work/bad" > "$work/bad.log" 2>&1; then
   echo "lerobot: lerobot-train accepted a dataset without observation.images.top" >&2
   exit 1
 fi
 $check names-key "$work/bad.log" observation.images.top
 
-# 4. lerobot-eval in LeRobot's Meta-World env (its frame is observation.image)
+# 5. lerobot-eval in LeRobot's Meta-World env (its frame is observation.image)
 if ! "$venv/bin/lerobot-eval" --policy.path="$trained" --policy.device=cpu --env.type=metaworld \
   --env.task=push-v3,drawer-open-v3 --eval.n_episodes=2 --eval.batch_size=1 \
   --rename_map="{\"observation.image\": \"$cam\"}" --output_dir="$work/eval" > "$work/eval.log" 2>&1; then

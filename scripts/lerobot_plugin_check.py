@@ -2,6 +2,7 @@
 
     python scripts/lerobot_plugin_check.py loss TRAIN_LOG                 # lerobot-train's loss fell
     python scripts/lerobot_plugin_check.py same POLICY_DIR DATASET [N]    # LeRobot and Policy act alike
+    python scripts/lerobot_plugin_check.py labels RUN DATASET             # LeRobot batches get the cache's labels
     python scripts/lerobot_plugin_check.py eval EVAL_DIR                  # lerobot-eval wrote its success rates
     python scripts/lerobot_plugin_check.py names-key LOG KEY              # the error names the key
 
@@ -59,6 +60,45 @@ def check_same(policy_dir: str, dataset: str, n: int = 8) -> int:
     return 0 if worst < 1e-5 else 1
 
 
+def check_labels(run: str, dataset: str, n: int = 64) -> int:
+    """The latent loss's labels inside LeRobot: `n` frames through LeRobot's dataset with the delta
+    indices the config asks for ([0, H]), labelled by the plugin's LAM, against the labels `unilact
+    label` stored in the cache for the same frames (`index` = the cache's frame); and the policy's
+    forward reports a latent loss on them."""
+    import numpy as np
+    import torch
+    from lerobot.datasets.factory import resolve_delta_timestamps
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
+    from lerobot.policies.factory import make_policy
+    from lerobot.utils.import_utils import register_third_party_plugins
+
+    from unilact.train.stage1 import ensure_labels
+
+    register_third_party_plugins()
+    from lerobot_policy_unilact import UniLACTConfig
+
+    meta = LeRobotDatasetMetadata("local/unilact-check", root=dataset)
+    cfg = UniLACTConfig(run=run, device="cpu")
+    delta = resolve_delta_timestamps(cfg, meta)
+    ds = LeRobotDataset("local/unilact-check", root=dataset, delta_timestamps=delta, video_backend="pyav")
+    policy = make_policy(cfg, ds_meta=meta)
+    cache, name = ensure_labels(cfg.lam, dataset, progress=False)
+    frames = np.linspace(0, len(ds) - 1, n).astype(int)
+    batch = torch.utils.data.default_collate([ds[int(i)] for i in frames])
+    codes, valid = policy.labeller(batch, cfg.image_key, cfg.depth_key, policy.depth_metric)
+    same = total = 0
+    for code, z in codes.items():
+        stored = torch.from_numpy(np.asarray(cache.labels(f"{name}/z_{code}"))[batch["index"].numpy()].astype(np.int64))
+        same += int((z == stored).all(1).sum())
+        total += len(z)
+    policy.train()
+    _, logs = policy.forward(batch)
+    latent = {k: round(float(v), 4) for k, v in logs.items() if k.startswith(("ce_", "acc_"))}
+    print(f"labels: H={cfg.lam_offset}, {int(valid.sum())}/{n} frames labelled; {same}/{total} (frame, code) labels "
+          f"equal the cache's; forward's latent terms {latent}")  # fmt: skip
+    return 0 if latent and same == total else 1
+
+
 def check_eval(eval_dir: str) -> int:
     """lerobot-eval's eval_info.json: successes per task and overall."""
     info = json.loads((Path(eval_dir) / "eval_info.json").read_text())
@@ -81,5 +121,5 @@ def check_names_key(log: str, key: str) -> int:
 
 if __name__ == "__main__":
     cmd, *args = sys.argv[1:]
-    fn = {"loss": check_loss, "same": check_same, "eval": check_eval, "names-key": check_names_key}[cmd]
+    fn = {"loss": check_loss, "same": check_same, "labels": check_labels, "eval": check_eval, "names-key": check_names_key}[cmd]
     sys.exit(fn(*[int(a) if a.isdigit() else a for a in args]))
