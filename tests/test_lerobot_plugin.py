@@ -159,6 +159,9 @@ def test_latent_loss_resolves_its_lam_with_lerobot(tmp_path):
     cfg = plugin.UniLACTConfig(run=str(run))
     assert cfg.observation_delta_indices == [0, 7] and cfg.latent_loss and cfg.lam == str(lam.resolve())
     assert plugin.UniLACTConfig(run=str(run), latent_loss=False).observation_delta_indices is None
+    saved = plugin.UniLACTConfig(run=run.name, chunk_size=5)  # a saved policy's config: run relative to its folder
+    saved.pretrained_path = tmp_path  # what --policy.path sets
+    assert saved.observation_delta_indices == [0, 7]
     (run / "config.json").write_text(json.dumps({**meta, "lam": str(tmp_path / "gone")}))
     with pytest.raises(ConfigError, match="gone.*--policy.lam.*latent_loss=false"):
         plugin.UniLACTConfig(run=str(run)).labelling_lam()

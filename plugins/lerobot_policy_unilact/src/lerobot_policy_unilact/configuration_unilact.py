@@ -99,14 +99,23 @@ class UniLACTConfig(PreTrainedConfig):
             num_warmup_steps=self.scheduler_warmup_steps, num_decay_steps=self.scheduler_decay_steps,
             peak_lr=self.optimizer_lr, decay_lr=self.optimizer_lr * self.scheduler_min_lr_ratio)  # fmt: skip
 
+    def run_dir(self) -> str:
+        """`run`; a saved policy's relative `unilact/` resolved against its folder (`pretrained_path`,
+        set by `--policy.path` before LeRobot builds the dataset, i.e. before the policy resolves it)."""
+        if self.run is None:
+            raise ConfigError("set --policy.run (a UniLACT run)")
+        if self.pretrained_path is not None and not Path(self.run).is_absolute():
+            inside = Path(self.pretrained_path) / self.run
+            if (inside / "config.json").is_file():
+                return str(inside)
+        return self.run
+
     def labelling_lam(self, meta: dict | None = None) -> str | None:
         """The LAM run the latent loss labels with (resolving `latent_loss`, `lam` and `lam_offset`),
         or None when there is no latent loss. `meta`: the run's config.json (default: read it)."""
         if self.latent_loss is False:
             return None
-        if self.run is None:
-            raise ConfigError("set --policy.run (a UniLACT run)")
-        meta = meta or run_meta(self.run)
+        meta = meta or run_meta(self.run_dir())
         if not meta.get("latent"):
             if self.latent_loss:
                 raise ConfigError(f"latent_loss=true, but the run {self.run} has no latents (a no-latent policy)")
