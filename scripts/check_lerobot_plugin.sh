@@ -18,7 +18,8 @@
 #      saved policy acts in LeRobot exactly as Policy.from_pretrained(OUT/unilact) does;
 #   3. the same from a run with latents (a short LAM, `unilact finetune --lam`): the LAM labels
 #      LeRobot's (o_t, o_{t+H}) batches exactly as the cache holds them, the latent loss trains,
-#      the loss falls, and the saved policy acts as Policy.from_pretrained does;
+#      the loss falls, the saved policy acts as Policy.from_pretrained does, and training goes on
+#      from it with --policy.path;
 #   4. the same command naming a camera the dataset lacks fails, and the error names that key;
 #   5. `lerobot-eval` runs the trained policy in LeRobot's Meta-World env, 2 episodes of 2 tasks.
 # Exit 0 only if every check holds. Its time and figures: docs/lerobot.md.
@@ -62,7 +63,7 @@ else
   trap 'rm -rf "$work"' EXIT
 fi
 rm -rf "$work/ds" "$work/ds.cache" "$work/run" "$work/export" "$work/train" "$work/bad" "$work/eval" \
-  "$work/lam" "$work/run-latent" "$work/train-latent"
+  "$work/lam" "$work/run-latent" "$work/train-latent" "$work/train-path"
 export OMP_NUM_THREADS="${OMP_NUM_THREADS:-1}" MUJOCO_GL="${MUJOCO_GL:-egl}"
 # offline and with its own cache: everything comes from the folders, never from the hub
 export HF_HUB_OFFLINE=1 HF_HOME="$work/hf"
@@ -106,6 +107,14 @@ if ! "$venv/bin/lerobot-train" "${train_args[@]}" --policy.run="$work/run-latent
 fi
 $check loss "$work/train-latent.log"
 $check same "$work/train-latent/checkpoints/last/pretrained_model" "$work/ds"
+# ... and on from the saved policy (--policy.path: LeRobot sets its processors' normaliser steps)
+if ! "$venv/bin/lerobot-train" "${train_args[@]/--policy.type=unilact/--policy.path=$work/train-latent/checkpoints/last/pretrained_model}" \
+  --steps=4 --log_freq=2 --save_freq=4 --output_dir="$work/train-path" > "$work/train-path.log" 2>&1; then
+  tail -n 30 "$work/train-path.log"
+  echo "lerobot: lerobot-train --policy.path failed (whole log: $work/train-path.log)" >&2
+  exit 1
+fi
+$check same "$work/train-path/checkpoints/last/pretrained_model" "$work/ds"
 
 # 4. a camera the dataset lacks: refused, naming the key
 if "$venv/bin/lerobot-train" "${train_args[@]}" --policy.run="$work/run" --policy.image_key=observation.images.top --steps=1 \

@@ -169,3 +169,24 @@ def test_latent_loss_resolves_its_lam_with_lerobot(tmp_path):
     assert plugin.UniLACTConfig(run=str(run)).observation_delta_indices is None
     with pytest.raises(ConfigError, match="no latents"):
         plugin.UniLACTConfig(run=str(run), latent_loss=True).labelling_lam()
+
+
+def test_processors_change_no_value_with_lerobot():
+    """The processors rename, batch and place only; their (un)normaliser steps, which `lerobot-train
+    --policy.path` overrides by name, map every feature type to IDENTITY even given statistics."""
+    pytest.importorskip("lerobot")
+    plugin = pytest.importorskip("lerobot_policy_unilact")
+    from lerobot.configs.types import FeatureType, PolicyFeature
+    from lerobot_policy_unilact.processor_unilact import make_unilact_pre_post_processors
+
+    cfg = plugin.UniLACTConfig(chunk_size=5, device="cpu", input_features={
+        CAM: PolicyFeature(type=FeatureType.VISUAL, shape=(3, 8, 8))},
+        output_features={"action": PolicyFeature(type=FeatureType.ACTION, shape=(4,))})  # fmt: skip
+    stats = {CAM: {"mean": np.full((3, 1, 1), 0.5), "std": np.full((3, 1, 1), 0.1)},
+             "action": {"mean": np.ones(4), "std": np.full(4, 2.0)}}  # fmt: skip
+    pre, post = make_unilact_pre_post_processors(cfg, dataset_stats=stats)
+    names = [type(s).__name__ for s in pre.steps] + [type(s).__name__ for s in post.steps]
+    assert "NormalizerProcessorStep" in names and "UnnormalizerProcessorStep" in names
+    image, action = torch.rand(3, 8, 8), torch.randn(1, 4)
+    assert torch.equal(pre({CAM: image, "task": "push"})[CAM][0], image)
+    assert torch.equal(post(action), action)

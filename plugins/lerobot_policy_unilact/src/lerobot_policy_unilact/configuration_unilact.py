@@ -9,11 +9,11 @@ action head starts new). A saved policy carries that run inside its folder (`uni
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from lerobot.configs.policies import PreTrainedConfig
-from lerobot.configs.types import FeatureType
+from lerobot.configs.types import FeatureType, NormalizationMode
 from lerobot.optim.optimizers import AdamWConfig
 from lerobot.optim.schedulers import CosineDecayWithWarmupSchedulerConfig
 
@@ -42,6 +42,8 @@ class UniLACTConfig(PreTrainedConfig):
     depth_key: the depth map a depth-aware LAM reads (None: `<image_key>_depth`).
     task_map: {task string LeRobot sends: the instruction given to the policy instead} (None:
         LeRobot's Meta-World task descriptions -> our first training paraphrase of each task).
+    normalization_mapping: every feature type IDENTITY: the policy normalises inside itself (the
+        processors' normaliser steps are there only for lerobot-train --policy.path, which sets them).
     optimizer_* / scheduler_*: `unilact finetune`'s AdamW (betas 0.9, 0.95; decay on weight
         matrices only) with linear warm-up and cosine decay to lr * min_lr_ratio; the cpu preset's values.
     """
@@ -57,6 +59,9 @@ class UniLACTConfig(PreTrainedConfig):
     lam: str | None = None
     lam_offset: int | None = None
     depth_key: str | None = None
+
+    normalization_mapping: dict[str, NormalizationMode] = field(
+        default_factory=lambda: {t: NormalizationMode.IDENTITY for t in ("VISUAL", "STATE", "ACTION")})  # fmt: skip
 
     optimizer_lr: float = 1e-3
     optimizer_weight_decay: float = 1e-4
