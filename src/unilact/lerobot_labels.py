@@ -60,9 +60,8 @@ class BatchLabeller:
         return label_offset(self.meta, fps)
 
     def depth_mode(self, metric: bool) -> str:
-        """The cache's normalisation: the LAM's `data.depth_norm`, `auto` = clip for metric depth."""
-        mode = self.data.depth_norm
-        return ("clip" if metric else "minmax") if mode == "auto" else mode
+        """The cache's normalisation: the LAM's `data.depth_norm` for this dataset (`depth.resolve_mode`)."""
+        return depth_norm.resolve_mode(self.data.depth_norm, metric)
 
     @torch.no_grad()
     def __call__(self, batch: dict, image_key: str, depth_key: str | None = None,

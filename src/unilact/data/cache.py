@@ -68,9 +68,7 @@ def source_fingerprint(root: Path) -> str:
 
 
 def _settings(cfg: DataConfig, src: EpisodeSource) -> dict:
-    mode = cfg.depth_norm
-    if mode == "auto":
-        mode = "clip" if src.depth_is_metric else "minmax"
+    mode = depth_norm.resolve_mode(cfg.depth_norm, src.depth_is_metric)
     return {
         "version": CACHE_VERSION,
         "resolution": cfg.resolution,

@@ -17,6 +17,11 @@ NORMALISATIONS = ("clip", "minmax")
 _SCALE = 65534  # stored code: 0 = invalid, 1..65535 = value in [0, 1]
 
 
+def resolve_mode(mode: str, metric: bool) -> str:
+    """`data.depth_norm` for one dataset: `auto` is clip for metric depth, minmax for relative depth."""
+    return ("clip" if metric else "minmax") if mode == "auto" else mode
+
+
 def valid_mask(depth: np.ndarray) -> np.ndarray:
     return np.isfinite(depth) & (depth > 0)
 
