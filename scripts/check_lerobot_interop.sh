@@ -23,33 +23,20 @@ reader_packages=(lerobot-dataset==0.4.4 torch==2.14.1 torchvision==0.29.1 torchc
 ffmpeg_packages=(libavcodec59 libavformat59 libavutil57 libswscale6 libavdevice59 libavfilter8)
 
 # shellcheck source=scripts/apt_install.sh
-source scripts/apt_install.sh  # (the working directory is the repository root)
+source scripts/apt_install.sh
+# shellcheck source=scripts/side_venv.sh
+source scripts/side_venv.sh
 apt_install interop "${ffmpeg_packages[@]}"
 
-stamp="$venv/.unilact-interop"
 want="${reader_packages[*]}"
-if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
-  python_bin="${PYTHON:-$(command -v python3.11 || command -v python3)}"
-  echo "interop: building $venv with ${reader_packages[*]} (first run: several GB)"
-  rm -rf "$venv"
-  "$python_bin" -m venv "$venv"
-  if ! "$venv/bin/pip" install -q "${reader_packages[@]}" > "$venv/pip.log" 2>&1; then
-    tail -n 20 "$venv/pip.log"
-    echo "interop: pip install failed (whole log: $venv/pip.log)" >&2
-    exit 1
-  fi
-  echo "$want" > "$stamp"
+if venv_stale interop "$venv" "$want"; then
+  venv_new interop "$venv" "${reader_packages[@]}"
+  venv_stamp interop "$venv" "$want"
 fi
 "$venv/bin/python" -c "import importlib.metadata as m; print('interop: reader', *(f'{p}=={m.version(p)}' for p in ('lerobot-dataset', 'torch', 'torchvision', 'torchcodec', 'lerobot-doctor')))"
 
 [ -x .venv/bin/unilact ] || scripts/setup.sh
-if [ -n "${UNILACT_INTEROP_OUT:-}" ]; then
-  work="$UNILACT_INTEROP_OUT"
-  mkdir -p "$work"
-else
-  work="$(mktemp -d)"
-  trap 'rm -rf "$work"' EXIT
-fi
+work_folder interop "${UNILACT_INTEROP_OUT:-}"
 rm -rf "$work/ds"
 OMP_NUM_THREADS=1 .venv/bin/unilact collect --out "$work/ds" --tasks reach,door-open,drawer-close \
   --episodes-per-task 2 --workers 1 --seed 0 --quiet

@@ -26,42 +26,26 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
+# shellcheck source=scripts/side_venv.sh
+source scripts/side_venv.sh  # (the working directory is the repository root)
 venv="${UNILACT_LEROBOT_VENV:-.lerobot-venv}"
 lerobot_packages=(lerobot==0.4.4 torch==2.9.1 torchvision==0.24.1)
-stamp="$venv/.unilact-lerobot"
 want="${lerobot_packages[*]}"
 start=$(date +%s)
-if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
-  python_bin="${PYTHON:-$(command -v python3.11 || command -v python3)}"
+if venv_stale lerobot "$venv" "$want"; then
   if [ ! -x "$venv/bin/lerobot-train" ] || ! "$venv/bin/python" -c "import lerobot, torch" 2> /dev/null; then
-    echo "lerobot: building $venv with ${lerobot_packages[*]} (first run: several GB)"
-    rm -rf "$venv"
-    "$python_bin" -m venv "$venv"
-    if ! "$venv/bin/pip" install -q "${lerobot_packages[@]}" > "$venv/pip.log" 2>&1; then
-      tail -n 20 "$venv/pip.log"
-      echo "lerobot: pip install failed (whole log: $venv/pip.log)" >&2
-      exit 1
-    fi
+    venv_new lerobot "$venv" "${lerobot_packages[@]}"
   fi
   "$venv/bin/pip" freeze | grep -v -e '^-e' -e '^unilact' -e '^lerobot_policy_unilact' > "$venv/constraints.txt"
   echo "transformers<5" >> "$venv/constraints.txt"
-  if ! "$venv/bin/pip" install -q -c "$venv/constraints.txt" -e . -e plugins/lerobot_policy_unilact >> "$venv/pip.log" 2>&1; then
-    tail -n 20 "$venv/pip.log"
-    echo "lerobot: installing unilact and the plugin failed (whole log: $venv/pip.log)" >&2
-    exit 1
-  fi
-  echo "$want" > "$stamp"
+  venv_pip lerobot "$venv" "installing unilact and the plugin" \
+    -c "$venv/constraints.txt" -e . -e plugins/lerobot_policy_unilact
+  venv_stamp lerobot "$venv" "$want"
 fi
 "$venv/bin/python" -c "import importlib.metadata as m; print('lerobot:', *(f'{p}=={m.version(p)}' for p in ('lerobot', 'torch', 'metaworld', 'unilact', 'lerobot_policy_unilact')))"
 
 [ -x .venv/bin/unilact ] || scripts/setup.sh
-if [ -n "${UNILACT_LEROBOT_OUT:-}" ]; then
-  work="$UNILACT_LEROBOT_OUT"
-  mkdir -p "$work"
-else
-  work="$(mktemp -d)"
-  trap 'rm -rf "$work"' EXIT
-fi
+work_folder lerobot "${UNILACT_LEROBOT_OUT:-}"
 rm -rf "$work/ds" "$work/ds.cache" "$work/run" "$work/export" "$work/train" "$work/bad" "$work/eval" \
   "$work/lam" "$work/run-latent" "$work/train-latent" "$work/train-path"
 export OMP_NUM_THREADS="${OMP_NUM_THREADS:-1}" MUJOCO_GL="${MUJOCO_GL:-egl}"
@@ -74,8 +58,8 @@ cam=observation.images.corner2_lerobot
 .venv/bin/unilact collect --out "$work/ds" --tasks push,drawer-open --episodes-per-task 3 --workers 1 --seed 0 \
   --camera corner2_lerobot --quiet 'collect.seen_tasks=[push,drawer-open]' collect.demo_fraction=1.0 \
   collect.rgb_format=image  # PNG frames: no video decoder needed (torchcodec wants FFmpeg's libraries)
-.venv/bin/unilact finetune --dataset "$work/ds" --out "$work/run" --steps 20 --quiet \
-  finetune.eval_every=20 finetune.ckpt_every=20 > "$work/finetune.log" 2>&1 || { tail -n 20 "$work/finetune.log"; exit 1; }
+run_logged lerobot "$work/finetune.log" "unilact finetune" .venv/bin/unilact finetune --dataset "$work/ds" \
+  --out "$work/run" --steps 20 --quiet finetune.eval_every=20 finetune.ckpt_every=20
 "$venv/bin/unilact" export-lerobot "$work/run" "$work/export"
 $check same "$work/export" "$work/ds"
 
@@ -83,37 +67,28 @@ $check same "$work/export" "$work/ds"
 train_args=(--policy.type=unilact --policy.device=cpu
   --dataset.repo_id=local/unilact-check --dataset.root="$work/ds" --dataset.video_backend=pyav
   --batch_size=8 --num_workers=0 --eval_freq=0 --wandb.enable=false)
-if ! "$venv/bin/lerobot-train" "${train_args[@]}" --policy.run="$work/run" --steps=300 --log_freq=50 --save_freq=300 \
-  --output_dir="$work/train" > "$work/train.log" 2>&1; then
-  tail -n 30 "$work/train.log"
-  echo "lerobot: lerobot-train failed (whole log: $work/train.log)" >&2
-  exit 1
-fi
+run_logged lerobot "$work/train.log" lerobot-train "$venv/bin/lerobot-train" "${train_args[@]}" \
+  --policy.run="$work/run" --steps=300 --log_freq=50 --save_freq=300 --output_dir="$work/train"
 $check loss "$work/train.log"
 trained="$work/train/checkpoints/last/pretrained_model"
 $check same "$trained" "$work/ds"
 
 # 3. lerobot-train from a run with latents: the latent loss on the LAM's labels of (o_t, o_{t+H})
-.venv/bin/unilact train-lam --dataset "$work/ds" --out "$work/lam" --steps 20 --quiet \
-  lam_train.eval_every=20 lam_train.ckpt_every=20 lam_train.eval_samples=32 > "$work/lam.log" 2>&1 || { tail -n 20 "$work/lam.log"; exit 1; }
-.venv/bin/unilact finetune --dataset "$work/ds" --out "$work/run-latent" --lam "$work/lam" --steps 20 --quiet \
-  finetune.eval_every=20 finetune.ckpt_every=20 > "$work/finetune-latent.log" 2>&1 || { tail -n 20 "$work/finetune-latent.log"; exit 1; }
+run_logged lerobot "$work/lam.log" "unilact train-lam" .venv/bin/unilact train-lam --dataset "$work/ds" \
+  --out "$work/lam" --steps 20 --quiet lam_train.eval_every=20 lam_train.ckpt_every=20 lam_train.eval_samples=32
+run_logged lerobot "$work/finetune-latent.log" "unilact finetune --lam" .venv/bin/unilact finetune \
+  --dataset "$work/ds" --out "$work/run-latent" --lam "$work/lam" --steps 20 --quiet \
+  finetune.eval_every=20 finetune.ckpt_every=20
 $check labels "$work/run-latent" "$work/ds"
-if ! "$venv/bin/lerobot-train" "${train_args[@]}" --policy.run="$work/run-latent" --steps=200 \
-  --log_freq=50 --save_freq=200 --output_dir="$work/train-latent" > "$work/train-latent.log" 2>&1; then
-  tail -n 30 "$work/train-latent.log"
-  echo "lerobot: lerobot-train with the latent loss failed (whole log: $work/train-latent.log)" >&2
-  exit 1
-fi
+run_logged lerobot "$work/train-latent.log" "lerobot-train with the latent loss" "$venv/bin/lerobot-train" \
+  "${train_args[@]}" --policy.run="$work/run-latent" --steps=200 --log_freq=50 --save_freq=200 \
+  --output_dir="$work/train-latent"
 $check loss "$work/train-latent.log"
 $check same "$work/train-latent/checkpoints/last/pretrained_model" "$work/ds"
 # ... and on from the saved policy (--policy.path: LeRobot sets its processors' normaliser steps)
-if ! "$venv/bin/lerobot-train" "${train_args[@]/--policy.type=unilact/--policy.path=$work/train-latent/checkpoints/last/pretrained_model}" \
-  --steps=4 --log_freq=2 --save_freq=4 --output_dir="$work/train-path" > "$work/train-path.log" 2>&1; then
-  tail -n 30 "$work/train-path.log"
-  echo "lerobot: lerobot-train --policy.path failed (whole log: $work/train-path.log)" >&2
-  exit 1
-fi
+run_logged lerobot "$work/train-path.log" "lerobot-train --policy.path" "$venv/bin/lerobot-train" \
+  "${train_args[@]/--policy.type=unilact/--policy.path=$work/train-latent/checkpoints/last/pretrained_model}" \
+  --steps=4 --log_freq=2 --save_freq=4 --output_dir="$work/train-path"
 $check same "$work/train-path/checkpoints/last/pretrained_model" "$work/ds"
 
 # 4. a camera the dataset lacks: refused, naming the key
@@ -125,12 +100,8 @@ fi
 $check names-key "$work/bad.log" observation.images.top
 
 # 5. lerobot-eval in LeRobot's Meta-World env (its frame is observation.image)
-if ! "$venv/bin/lerobot-eval" --policy.path="$trained" --policy.device=cpu --env.type=metaworld \
-  --env.task=push-v3,drawer-open-v3 --eval.n_episodes=2 --eval.batch_size=1 \
-  --rename_map="{\"observation.image\": \"$cam\"}" --output_dir="$work/eval" > "$work/eval.log" 2>&1; then
-  tail -n 30 "$work/eval.log"
-  echo "lerobot: lerobot-eval failed (whole log: $work/eval.log)" >&2
-  exit 1
-fi
+run_logged lerobot "$work/eval.log" lerobot-eval "$venv/bin/lerobot-eval" --policy.path="$trained" \
+  --policy.device=cpu --env.type=metaworld --env.task=push-v3,drawer-open-v3 --eval.n_episodes=2 \
+  --eval.batch_size=1 --rename_map="{\"observation.image\": \"$cam\"}" --output_dir="$work/eval"
 $check eval "$work/eval"
 echo "lerobot: all checks passed in $(( $(date +%s) - start )) s; venv $(du -sh "$venv" | cut -f1)"
