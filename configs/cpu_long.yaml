@@ -30,3 +30,4 @@ study:                    # `unilact study --preset cpu_long` (docs/study.md): t
   variants: [unilact, rgb, none]
   seeds: 2
   episodes_per_task: 50
+  lanes: 2                      # two processes share the cells, one torch thread each (~2x on 2 cores)

@@ -63,3 +63,4 @@ study:
   seeds: 2
   episodes_per_task: 2
   n_boot: 1000
+  lanes: 2                # two processes share the cells, one torch thread each

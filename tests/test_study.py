@@ -150,8 +150,8 @@ def names(p) -> list[str]:
 def test_the_study_schedules_one_lam_per_mode_and_one_pretraining_per_seed(tmp_path):
     stages = names(build_study(tmp_path, load_config("smoke"), progress=False))
     cells = study_cells(load_config("smoke"))
-    assert len(cells) == 4 * 2 * 2 and stages[0] == "collect" and stages[-1] == "report"
-    assert stages[1:5] == ["train-lam-unilarn", "label-unilarn", "train-lam-rgb", "label-rgb"]
+    assert len(cells) == 4 * 2 * 2 and stages[:2] == ["collect", "cache"] and stages[-1] == "report"
+    assert stages[2:6] == ["train-lam-unilarn", "label-unilarn", "train-lam-rgb", "label-rgb"]
     assert [n for n in stages if n.startswith("pretrain-")] == [
         "pretrain-unilact-s0", "pretrain-rgb-s0", "pretrain-unilact-s1", "pretrain-rgb-s1"]  # fmt: skip
     # each stage-2 run's latent-transfer diagnostic right after it
@@ -164,6 +164,22 @@ def test_the_study_schedules_one_lam_per_mode_and_one_pretraining_per_seed(tmp_p
     assert not any(n.startswith("oracle-plan-none") for n in stages)
     assert "finetune-none-ft-alldemos-s1" in stages and not any(n.startswith("pretrain-none") for n in stages)
     assert not tmp_path.joinpath("config.yaml").exists()  # building (e.g. --list) writes nothing
+
+
+def test_the_study_units_group_every_stage_but_the_report_after_what_it_needs(tmp_path):
+    from unilact.lanes import check_units
+
+    p = build_study(tmp_path, load_config("smoke"), progress=False)
+    check_units(p, p.units)  # needs name earlier units, no stage in two
+    in_units = [s for u in p.units for s in u.stages]
+    assert sorted(in_units + ["report"]) == sorted(names(p))
+    by = {u.name: u for u in p.units}
+    assert by["data"].stages == ["collect", "cache"] and by["lam-rgb"].needs == ["data"]
+    assert by["pretrain-rgb-s1"].stages == ["pretrain-rgb-s1", "transfer-rgb-s1"]
+    assert by["pretrain-rgb-s1"].needs == ["lam-rgb"]
+    assert by["cell-rgb-1demos-s1"].stages == ["finetune-rgb-1demos-s1", "oracle-plan-rgb-1demos-s1",
+                                                "eval-rgb-1demos-s1"]  # fmt: skip
+    assert by["cell-rgb-1demos-s1"].needs == ["pretrain-rgb-s1"] and by["cell-none-alldemos-s0"].needs == ["data"]
 
 
 def finish(results, cfg, cell: Cell, seen_rate=0.5, seed0=0, rng=None):
@@ -188,7 +204,7 @@ def test_cells_finished_in_the_results_folder_are_not_scheduled_again(tmp_path):
     stages = names(build_study(tmp_path / "s", raw, results=results, progress=False))
     assert not any("rgb" in n for n in stages)  # every rgb cell is done: no LAM, labels, pretraining
     assert not any(n.endswith("-s0") for n in stages)  # nor anything of seed 0
-    assert stages[:3] == ["collect", "train-lam-unilarn", "label-unilarn"] and "pretrain-unilact-s1" in stages
+    assert stages[:4] == ["collect", "cache", "train-lam-unilarn", "label-unilarn"] and "pretrain-unilact-s1" in stages
     assert [n for n in stages if n.startswith("eval-")] == [
         f"eval-{v}-{b}demos-s1" for b in (1, "all") for v in ("unilact", "none", "none-ft")]  # fmt: skip
     for c in study_cells(cfg):
@@ -222,6 +238,7 @@ def test_a_cell_recorded_before_a_key_existed_matches_at_that_keys_default(tmp_p
 def fake_stages(monkeypatch):
     """Every stage function of the study replaced by one that writes what the next stage reads."""
     from unilact import pipeline
+    from unilact.data import cache
     from unilact.eval import latent_transfer, oracle_plan
     from unilact.sim import collect
     from unilact.train import stage1, stage2, stage3
@@ -258,6 +275,7 @@ def fake_stages(monkeypatch):
     monkeypatch.setattr(latent_transfer, "export_transfer", fake_transfer)
     monkeypatch.setattr(oracle_plan, "export_oracle_plan", fake_oracle_plan)
     monkeypatch.setattr(collect, "collect", lambda *a, **k: calls.append(("collect",)))
+    monkeypatch.setattr(cache, "build_cache", lambda *a, **k: calls.append(("cache",)))
     monkeypatch.setattr(stage1, "train_lam", lambda data, run, cfg, progress: calls.append(("lam", cfg.lam.mode)))
     monkeypatch.setattr(stage1, "ensure_labels", lambda *a, **k: None)
     monkeypatch.setattr(stage2, "pretrain", lambda lam, data, out, cfg, progress: calls.append(("pretrain", out)))
@@ -367,7 +385,7 @@ def test_study_list_on_the_command_line(tmp_path, capsys):
 
     assert main(["study", "--preset", "cpu", "--out", str(tmp_path / "s"), "--list"]) == 0
     out = capsys.readouterr().out
-    assert "24 cells, 0 finished" in out and "[78/78] report" in out and "transfer-unilact-s2" in out  # + 6 transfers
+    assert "24 cells, 0 finished" in out and "[79/79] report" in out and "transfer-unilact-s2" in out  # + 6 transfers
     assert "oracle-plan-rgb-10demos-s1" in out  # + 12 oracle plans (the latent cells)
     assert main(["study", "--preset", "cpu", "--out", str(tmp_path / "s"), "study.seed=1", "--list"]) == 2
 

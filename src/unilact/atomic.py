@@ -1,6 +1,6 @@
 """Files that appear complete or not at all: a temp name beside the target, renamed onto it on success.
 
-A process killed mid-write leaves at most `<name>.tmp-<pid>` behind, never a truncated file under
+A process killed mid-write leaves at most `<name>.tmp-<pid>-<thread>` behind, never a truncated file under
 the real name.
 """
 
@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import os
+import threading
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -18,12 +19,17 @@ import numpy as np
 def atomic_path(path: Path):
     """Yield a temp path beside `path`; rename it onto `path` only if the block succeeds."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f"{path.name}.tmp-{os.getpid()}")
+    tmp = path.with_name(f"{path.name}.tmp-{os.getpid()}-{threading.get_ident()}")  # one per writer
     try:
         yield tmp
         os.replace(tmp, path)
     finally:
         tmp.unlink(missing_ok=True)
+
+
+def write_text_atomic(path: Path, text: str) -> None:
+    with atomic_path(path) as tmp:
+        tmp.write_text(text)
 
 
 def write_json_atomic(path: Path, obj) -> None:

@@ -182,10 +182,10 @@ def cmd_ablate(args) -> int:
 def cmd_study(args) -> int:
     from pathlib import Path
 
-    from unilact.study import build_study, study_cells, write_study_report
+    from unilact.study import build_study, run_study, study_cells, write_study_report
 
     cfg = _load(args, {})
-    p = build_study(args.out, cfg, results=args.results, progress=not args.quiet)
+    p = build_study(args.out, cfg, results=args.results, progress=not args.quiet, lane=args.lane)
     if args.list:
         cells = len(study_cells(p.cfg))
         todo = sum(name.startswith("eval-") for name, _ in p.stages)
@@ -199,11 +199,15 @@ def cmd_study(args) -> int:
         path = write_study_report(Path(args.out), p.cfg, Path(args.results) if args.results else None)
         print(f"{path}: written from the finished cells")
         return 0
-    if p.cfg.study.background_eval and "OMP_NUM_THREADS" not in os.environ:
-        import torch  # leave a core to the evaluation that runs beside the training
+    if "OMP_NUM_THREADS" not in os.environ and (p.cfg.study.background_eval or p.cfg.study.lanes > 1):
+        import torch  # a core for each lane, or one left to the evaluation that runs beside the training
 
-        torch.set_num_threads(max(1, (os.cpu_count() or 2) - 1))
-    p.run()
+        cores = os.cpu_count() or 2
+        torch.set_num_threads(1 if p.cfg.study.lanes > 1 else max(1, cores - 1))
+    run_study(p, Path(args.results) if args.results else None, lane=args.lane)
+    if args.lane:
+        print(f"{args.out}: lane {args.lane} has no unit left to run")
+        return 0
     print(f"{args.out}: study done; report {args.out}/report.md" + (f" and {args.results}/report.md" if args.results else ""))
     return 0
 
@@ -507,6 +511,7 @@ def build_parser() -> argparse.ArgumentParser:
                    "finished so far (missing cells marked) and run nothing")  # fmt: skip
     p.add_argument("--list", action="store_true", help="print the stages that would run, and run nothing")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.add_argument("--lane", type=int, default=0, help=argparse.SUPPRESS)  # a lane process that lane 0 started
     _add_config_args(p)
     p.set_defaults(func=cmd_study)
 

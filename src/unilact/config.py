@@ -617,6 +617,9 @@ class StudyConfig:
     Running:
         background_eval: each evaluation runs as a subprocess (one torch thread) beside the next
             cell's training, one at a time: on 2 cores the study takes about half the time.
+        lanes: processes that share the study's stages, one torch thread each (`unilact.lanes`):
+            each runs the next unit (a LAM, a stage 2, a cell) that no other runs and whose inputs
+            are done. A cell's results do not depend on it; a run may resume with another count.
     """
 
     pool_episodes_per_task: int = 100
@@ -628,8 +631,11 @@ class StudyConfig:
     n_boot: int = 10_000
     boot_seed: int = 0
     background_eval: bool = True
+    lanes: int = 1
 
     def __post_init__(self):
+        if self.lanes < 1:
+            raise ConfigError(f"study.lanes={self.lanes}: need at least 1 process")
         bad = [v for v in self.variants if v not in STUDY_VARIANTS]
         if bad or not self.variants or len(set(self.variants)) < len(self.variants):
             raise ConfigError(f"study.variants={self.variants}: need distinct names among {', '.join(STUDY_VARIANTS)}")

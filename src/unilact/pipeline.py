@@ -17,6 +17,7 @@ DIR/logs/) that runs them with their own markers beside UniLACT's policy stages,
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import logging
@@ -32,9 +33,10 @@ from pathlib import Path
 
 import yaml
 
-from unilact.atomic import write_json_atomic
+from unilact.atomic import write_json_atomic, write_text_atomic
 from unilact.config import Config, dump_yaml, policy_head_line, settings_dict, with_defaults
 from unilact.errors import ConfigError, DatasetError, UnilactError
+from unilact.lanes import Unit
 
 log = logging.getLogger(__name__)
 
@@ -62,14 +64,18 @@ def _raise_exit(signum, frame):
 
 
 class Pipeline:
-    def __init__(self, out: str | Path, cfg: Config, progress: bool = True, status: str = "pipeline.json"):
-        self.out, self.cfg, self.progress = Path(out), cfg, progress
+    def __init__(self, out: str | Path, cfg: Config, progress: bool = True, status: str = "pipeline.json",
+                 unchecked: tuple[str, ...] = ()):  # fmt: skip
+        """`unchecked`: "section.key" settings that may differ from the run found in `out`
+        (how it is run, not what it computes)."""
+        self.out, self.cfg, self.progress, self.unchecked = Path(out), cfg, progress, unchecked
         self.status_path = self.out / status
         self.status = json.loads(self.status_path.read_text()) if self.status_path.is_file() else {"stages": {}}
         self.stages: list[tuple[str, Callable[[], object]]] = []
         self.background: dict[str, Callable[[], object] | None] = {}  # stage -> what runs once its process succeeded
         self.barriers: set[str] = set()
         self.needs: dict[str, str] = {}  # stage -> the background process's stage it needs done first
+        self.units: list[Unit] = []  # how several lane processes may share the stages (unilact.lanes)
         self._job: _Job | None = None
         self._threads: int | None = None  # this process's torch threads before a background stage started
 
@@ -95,41 +101,37 @@ class Pipeline:
         since that run was made counts at its default)."""
         config = self.out / "config.yaml"
         old = with_defaults(Config, yaml.safe_load(config.read_text())) if config.is_file() else None
-        if old is not None and settings_dict(old) != settings_dict(self.cfg):
+        if old is not None and self._checked(old) != self._checked(self.cfg):
             raise ConfigError(f"{self.out}: holds a pipeline run with other settings; choose another --out")
+
+    def _checked(self, cfg: Config) -> dict:
+        settings = settings_dict(cfg)
+        for key in self.unchecked:
+            section, name = key.split(".")
+            settings[section].pop(name, None)
+        return settings
 
     def done(self, name: str) -> bool:
         return (self.out / ".done" / f"{name}.json").is_file()
 
     def run(self) -> dict:
+        with self.running():
+            for i, (name, fn) in enumerate(self.stages, 1):
+                self.run_stage(f"[{i}/{len(self.stages)}] {name}", name, fn)
+            self._reap(wait=True)
+        return self.status
+
+    @contextlib.contextmanager
+    def running(self):
+        """Around a run of stages: the config checked and recorded, SIGTERM raised as an exit, and
+        on the way out (interrupted too) the background stage stopped and the cores given back."""
         self.check_config()
         self.out.mkdir(parents=True, exist_ok=True)
         write_text_atomic(self.out / "config.yaml", dump_yaml(self.cfg))
         main = threading.current_thread() is threading.main_thread()  # signal handlers live there only
         previous = signal.signal(signal.SIGTERM, _raise_exit) if main else None  # `kill` ends a background stage too
         try:
-            for i, (name, fn) in enumerate(self.stages, 1):
-                head = f"[{i}/{len(self.stages)}] {name}"
-                wait = name in self.background or name in self.barriers
-                self._reap(wait)
-                if wait:
-                    self._share_cores(False)
-                if self.done(name):
-                    print(f"{head}: done earlier, skipped", flush=True)
-                    if name in self.background:  # the stages beside it run as they would with it running
-                        self._share_cores(True)
-                    continue
-                if name in self.background:
-                    self._launch(name, head, fn)
-                    continue
-                if name in self.needs:
-                    self._wait_for(name, self.needs[name])
-                print(f"{head} ...", flush=True)
-                self._set(name, {"state": "running", "started": time.time()})
-                t0 = time.perf_counter()
-                fn()
-                self._finish(name, head, round(time.perf_counter() - t0, 1))
-            self._reap(wait=True)
+            yield self
         finally:
             if self._job is not None:  # interrupted: stop the background stage; it reruns next time
                 self._job.proc.terminate()
@@ -138,7 +140,37 @@ class Pipeline:
             self._share_cores(False)
             if main:
                 signal.signal(signal.SIGTERM, previous)
-        return self.status
+
+    def run_stage(self, head: str, name: str, fn: Callable[[], object]) -> None:
+        """One stage (inside `running`): skipped when marked done, launched when a background
+        stage, else run here and marked done."""
+        wait = name in self.background or name in self.barriers
+        self._reap(wait)
+        if wait:
+            self._share_cores(False)
+        if self.done(name):
+            print(f"{head}: done earlier, skipped", flush=True)
+            if name in self.background:  # the stages beside it run as they would with it running
+                self._share_cores(True)
+            return
+        if name in self.background:
+            self._launch(name, head, fn)
+            return
+        if name in self.needs:
+            self._wait_for(name, self.needs[name])
+        print(f"{head} ...", flush=True)
+        self._set(name, {"state": "running", "started": time.time()})
+        t0 = time.perf_counter()
+        fn()
+        self._finish(name, head, round(time.perf_counter() - t0, 1))
+
+    def reap(self, wait: bool = False) -> None:
+        """Finish the background stage if its process has ended (with `wait`: once it has)."""
+        self._reap(wait)
+
+    @property
+    def background_running(self) -> bool:
+        return self._job is not None
 
     def _finish(self, name: str, head: str, seconds: float, finished: float | None = None) -> None:
         finished = time.time() if finished is None else finished
@@ -527,7 +559,3 @@ def _pct(x: float | None) -> str:
     return "–" if x is None else f"{100 * x:.1f}"
 
 
-def write_text_atomic(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    tmp.replace(path)

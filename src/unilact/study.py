@@ -17,8 +17,10 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 import re
 import shutil
+import subprocess
 import sys
 import time
 from dataclasses import dataclass
@@ -29,12 +31,13 @@ import torch
 
 from unilact.atomic import write_json_atomic
 from unilact.config import STUDY_VARIANTS, Config, dump_yaml, policy_head_line, settings_dict
-from unilact.errors import ConfigError
+from unilact.errors import ConfigError, UnilactError
 from unilact.eval.latent_transfer import load_transfers, transfer_markdown
 from unilact.eval.oracle_plan import load_oracle_plans, oracle_plan_markdown
 from unilact.eval.study_stats import COVERS
 from unilact.eval.study_stats import percent as _pct
 from unilact.eval.study_stats import seed_mean_text as _interval
+from unilact.lanes import Unit, exclusive, run_lane
 from unilact.pipeline import Pipeline, add_lam_stages, no_latent_cfg, with_lam_mode, with_policy_seed, write_text_atomic
 
 # Comparisons reported, in this order, for each pair whose two variants the study runs.
@@ -216,10 +219,11 @@ def _merge_stage_times(results: Path, times: dict) -> dict:
     """results/stages.json: {stage: {"seconds", "finished"}} of its last run, kept across runs
     (a bare number, from before `finished` was recorded, reads as seconds only)."""
     path = results / "stages.json"
-    merged = json.loads(path.read_text()) if path.is_file() else {}
-    merged = {k: v if isinstance(v, dict) else {"seconds": v, "finished": None} for k, v in merged.items()}
-    merged.update({k: v for k, v in times.items() if v.get("seconds") is not None})
-    write_json_atomic(path, merged)
+    with exclusive(results / ".stages.lock"):  # lanes finish cells at the same time
+        merged = json.loads(path.read_text()) if path.is_file() else {}
+        merged = {k: v if isinstance(v, dict) else {"seconds": v, "finished": None} for k, v in merged.items()}
+        merged.update({k: v for k, v in times.items() if v.get("seconds") is not None})
+        write_json_atomic(path, merged)
     return merged
 
 
@@ -249,9 +253,12 @@ def _git_revision() -> str | None:
 # ---------------------------------------------------------------- the stages
 
 
-def build_study(out: str | Path, cfg: Config, results: str | Path | None = None, progress: bool = True) -> Pipeline:
+def build_study(out: str | Path, cfg: Config, results: str | Path | None = None, progress: bool = True,
+                lane: int = 0) -> Pipeline:  # fmt: skip
     """The study as pipeline stages, less every cell already finished in `results` (default `out`)
-    and every stage that only finished cells need."""
+    and every stage that only finished cells need; `p.units` groups them for lanes. `lane`: which
+    of study.lanes processes this is (its status file; lane 0 is the one started by hand)."""
+    from unilact.data.cache import build_cache
     from unilact.eval.latent_transfer import export_transfer
     from unilact.eval.oracle_plan import export_oracle_plan
     from unilact.pipeline import evaluate_stage
@@ -262,31 +269,40 @@ def build_study(out: str | Path, cfg: Config, results: str | Path | None = None,
     cfg, out = study_config(cfg), Path(out)
     results = Path(results) if results else out
     check_results_folder(out, results)
-    data, p = out / "data", Pipeline(out, cfg, progress)
+    status = "pipeline.json" if lane == 0 else f"pipeline-lane{lane}.json"
+    data, p = out / "data", Pipeline(out, cfg, progress, status=status, unchecked=("study.lanes",))
     finished = finished_cells(results, cfg, study_cells(cfg))
     todo = [c for c in study_cells(cfg) if c not in finished]
-    if todo:
+    if todo:  # the cache once, before any lane's stage reads it
         p.add("collect", lambda: collect(cfg.collect, data, resume=True, progress=progress))
-    lams = add_lam_stages(p, data, cfg, [c.lam_mode for c in todo if c.lam_mode])
+        p.add("cache", lambda: build_cache(data, None, cfg.data, progress=progress))
+        p.units.append(Unit("data", ["collect", "cache"]))
+    modes = list(dict.fromkeys(c.lam_mode for c in todo if c.lam_mode))
+    lams = add_lam_stages(p, data, cfg, modes)
+    p.units += [Unit(f"lam-{m}", [f"train-lam-{m}", f"label-{m}"], ["data"]) for m in modes]
     pretrained = set()
     for c in todo:
         run, cc = out / "runs" / c.name, cell_config(cfg, c)
         init = out / "runs" / f"{c.variant}-s{c.seed}" / "pretrain" if c.lam_mode else None
+        stage2 = f"pretrain-{c.variant}-s{c.seed}"
         if c.lam_mode and (c.variant, c.seed) not in pretrained:
             pretrained.add((c.variant, c.seed))
-            p.add(f"pretrain-{c.variant}-s{c.seed}", lambda c=c, i=init: pretrain(
+            p.add(stage2, lambda c=c, i=init: pretrain(
                 lams[c.lam_mode], data, i, pretrain_config(cfg, c.variant, c.seed), progress=progress))  # fmt: skip
             p.add(f"transfer-{c.variant}-s{c.seed}",  # its latents on held-out seen and video-only tasks
                   lambda c=c, i=init: export_transfer(i, results, f"{c.variant}-s{c.seed}"))  # fmt: skip
+            p.units.append(Unit(stage2, [stage2, f"transfer-{c.variant}-s{c.seed}"], [f"lam-{c.lam_mode}"]))
         p.add(f"finetune-{c.name}", lambda r=run, cc=cc, i=init: finetune(data, r / "finetune", cc, init=i,
                                                                           progress=progress))  # fmt: skip
+        cell_stages = [f"finetune-{c.name}"]
         if c.lam_mode:  # its actions on held-out windows from its own latents, the LAM's (oracle plan), none
             p.add(f"oracle-plan-{c.name}", lambda r=run, c=c: export_oracle_plan(r / "finetune", results, c.name))
+            cell_stages.append(f"oracle-plan-{c.name}")
 
         def export(c=c, r=run):
             export_cell(p, r, results, c, cell_settings(cfg, c))
 
-        if cfg.study.background_eval:  # beside the next cell's training, in its own process
+        if cfg.study.background_eval and cfg.study.lanes == 1:  # beside the next cell's training, in its own process
             p.add_background(f"eval-{c.name}", lambda r=run, cc=cc: eval_command(r, cc), then=export)
         else:
             def evaluate(r=run, cc=cc, export=export):
@@ -294,8 +310,58 @@ def build_study(out: str | Path, cfg: Config, results: str | Path | None = None,
                 export()
 
             p.add(f"eval-{c.name}", evaluate)
+        p.units.append(Unit(f"cell-{c.name}", [*cell_stages, f"eval-{c.name}"], [stage2 if c.lam_mode else "data"]))
     p.add("report", lambda: write_study_report(out, cfg, results), wait=True)
     return p
+
+
+def run_study(p: Pipeline, results: Path | None, lane: int = 0) -> None:
+    """Run the study's stages in study.lanes processes, one torch thread each. Lane 0 (this
+    process, when started by hand) starts the others (`unilact study --lane K`, logs in
+    DIR/logs/lane-K.log), shares the units with them, waits for them, then writes the report."""
+    lanes = p.cfg.study.lanes
+    if lanes == 1:
+        p.run()
+        return
+    report = [(name, fn) for name, fn in p.stages if name not in {s for u in p.units for s in u.stages}]
+    if lane > 0:
+        with p.running():
+            run_lane(p, p.units, lane)
+        return
+    procs = []
+    try:
+        with p.running():
+            for k in range(1, lanes):
+                procs.append(_start_lane(p.out, results, k))
+            run_lane(p, p.units, 0, watch=lambda: _check_lanes(procs, wait=False))
+            _check_lanes(procs, wait=True)
+            for name, fn in report:
+                p.run_stage(f"[{len(p.stages)}/{len(p.stages)}] {name}", name, fn)
+    finally:
+        for proc, _ in procs:
+            if proc.poll() is None:  # interrupted: the other lanes stop too; their units rerun next time
+                proc.terminate()
+                proc.wait()
+
+
+def _start_lane(out: Path, results: Path | None, k: int) -> tuple[subprocess.Popen, Path]:
+    log_path = out / "logs" / f"lane-{k}.log"
+    log_path.parent.mkdir(parents=True, exist_ok=True)
+    cmd = [sys.executable, "-m", "unilact.cli", "study", "--preset", str(out / "config.yaml"), "--out", str(out),
+           "--quiet", "--lane", str(k)] + (["--results", str(results)] if results else [])  # fmt: skip
+    with open(log_path, "w") as log_file:
+        proc = subprocess.Popen(cmd, stdout=log_file, stderr=subprocess.STDOUT, env={**os.environ, "OMP_NUM_THREADS": "1"})
+    print(f"lane {k}: started (log {log_path})", flush=True)
+    return proc, log_path
+
+
+def _check_lanes(procs: list[tuple[subprocess.Popen, Path]], wait: bool) -> None:
+    """Raise if a lane process failed (with its log's last lines); `wait`: until all have ended."""
+    for proc, log_path in procs:
+        rc = proc.wait() if wait else proc.poll()
+        if rc:
+            tail = log_path.read_text(errors="replace").strip().splitlines()[-5:]
+            raise UnilactError(f"study lane process failed (exit {rc}); its log {log_path} ends:\n  " + "\n  ".join(tail))
 
 
 def eval_command(run: Path, cfg: Config) -> list[str]:
@@ -766,7 +832,10 @@ def _cost_lines(cfg: Config, s: dict) -> list[str]:
     if s["missing"] and "eval" in kinds:
         mean = {k: float(np.mean(v)) for k, v in kinds.items()}
         train = [mean.get(f"finetune {m['variant']}", 0.0) for m in s["missing"]]
-        if cfg.study.background_eval:  # each evaluation overlaps the next cell's fine-tuning
+        if cfg.study.lanes > 1:  # each lane runs its cells' evaluations itself
+            left = (sum(train) + mean["eval"] * len(train)) / cfg.study.lanes
+            how = f"on {cfg.study.lanes} lanes"
+        elif cfg.study.background_eval:  # each evaluation overlaps the next cell's fine-tuning
             left, how = sum(max(t, mean["eval"]) for t in train), "with the evaluations in the background"
         else:
             left, how = sum(train) + mean["eval"] * len(train), "one stage at a time"

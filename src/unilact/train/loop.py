@@ -173,11 +173,15 @@ def save_training_state(path: Path, model: nn.Module, optimizer, step: int, extr
 
 
 def remove_stale_temporaries(*folders: Path) -> list[Path]:
-    """Delete the `<name>.tmp-<pid>` files another process left in `folders` (an atomic write cut
-    off by a kill: at the paper's sizes a checkpoint's is ~1 GB); this process's own are kept."""
-    mine = f".tmp-{os.getpid()}"
+    """Delete the `<name>.tmp-<pid>-<thread>` files another process left in `folders` (an atomic
+    write cut off by a kill: at the paper's sizes a checkpoint's is ~1 GB); this process's own are kept."""
+
+    def writer(p: Path) -> str:  # the pid of the process that wrote it, "" when not such a file
+        pid = p.name.rpartition(".tmp-")[2].split("-")[0]
+        return pid if pid.isdigit() else ""
+
     stale = [p for folder in folders if folder.is_dir() for p in folder.glob("*.tmp-*")
-             if p.is_file() and p.name.rpartition(".tmp-")[2].isdigit() and not p.name.endswith(mine)]  # fmt: skip
+             if p.is_file() and writer(p) not in ("", str(os.getpid()))]  # fmt: skip
     for p in stale:
         p.unlink(missing_ok=True)
     if stale:
