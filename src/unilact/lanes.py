@@ -111,8 +111,8 @@ def run_lane(p: Pipeline, units: list[Unit], lane: int = 0, poll_s: float = 5.0,
         if unit is None:
             if not said_waiting:
                 left = ", ".join(u.name for u in todo[:3]) + (", ..." if len(todo) > 3 else "")
-                print(f"lane {lane}: waiting: each unit left runs (here or in another lane) or needs one that "
-                      f"does ({left})", flush=True)  # fmt: skip
+                print(f"lane {lane}: waiting: the units left ({left}) are running in another lane or need "
+                      "one that is", flush=True)  # fmt: skip
                 said_waiting = True
             time.sleep(poll_s)
             continue

@@ -328,10 +328,11 @@ def run_study(p: Pipeline, results: Path | None, lane: int = 0) -> None:
         with p.running():
             run_lane(p, p.units, lane)
         return
+    left = [u for u in p.units if not all(p.done(s) for s in u.stages)]
     procs = []
     try:
         with p.running():
-            for k in range(1, lanes):
+            for k in range(1, lanes if len(left) > 1 else 1):  # none when one unit or none is left
                 procs.append(_start_lane(p.out, results, k))
             run_lane(p, p.units, 0, watch=lambda: _check_lanes(procs, wait=False))
             _check_lanes(procs, wait=True)
