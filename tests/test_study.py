@@ -429,3 +429,22 @@ def test_the_clock_time_counts_overlapping_stages_once_and_not_the_gaps_between_
     times = {"finetune-a": t(0, 10), "eval-a": t(5, 20), "finetune-b": t(100, 130), "old": {"seconds": 7, "finished": None}}
     assert busy_wall_seconds(times) == 20 + 30
     assert busy_wall_seconds({"old": {"seconds": 7, "finished": None}}) is None
+
+
+def test_list_notes_say_which_lane_runs_a_stage_its_step_and_time_left(tmp_path):
+    from unilact.lanes import try_claim
+    from unilact.study import running_notes
+
+    p = build_study(tmp_path, load_config("smoke"), progress=False)
+    stage, now = "finetune-none-alldemos-s0", 1_000_000.0
+    tmp_path.joinpath("pipeline-lane1.json").write_text(json.dumps({"stages": {stage: {"state": "running", "started": now - 3600}}}))
+    run = tmp_path / "runs" / "none-alldemos-s0" / "finetune"
+    run.mkdir(parents=True)
+    run.joinpath("config.yaml").write_text("finetune:\n  steps: 1000\n  batch_size: 8\n  grad_accum: 1\n")
+    rows = [{"step": 50, "train/samples_per_s": 3.0}, {"step": 50, "eval/l1": 0.1}, {"step": 100, "train/samples_per_s": 4.0}]
+    run.joinpath("metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    claim = try_claim(tmp_path / ".locks" / "cell-none-alldemos-s0.lock")  # the lane holds its unit
+    assert running_notes(p, now) == {stage: "running in lane 1 for 1.0 h (60 min); step 100 of 1,000, about "
+                                            "30.0 min left at 0.50 steps/s"}  # fmt: skip
+    claim.close()  # the lane has gone
+    assert running_notes(p, now) == {stage: "started earlier, not running now (resumes from its checkpoints)"}

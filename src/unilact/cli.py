@@ -182,7 +182,7 @@ def cmd_ablate(args) -> int:
 def cmd_study(args) -> int:
     from pathlib import Path
 
-    from unilact.study import build_study, run_study, study_cells, write_study_report
+    from unilact.study import build_study, run_study, running_notes, study_cells, write_study_report
 
     cfg = _load(args, {})
     p = build_study(args.out, cfg, results=args.results, progress=not args.quiet, lane=args.lane)
@@ -191,8 +191,10 @@ def cmd_study(args) -> int:
         todo = sum(name.startswith("eval-") for name, _ in p.stages)
         print(f"{args.out}: {cells} cells, {cells - todo} finished in {args.results or args.out}; "
               f"{len(p.stages)} stages scheduled:")  # fmt: skip
+        notes = running_notes(p)
         for i, (name, _) in enumerate(p.stages, 1):
-            print(f"  [{i}/{len(p.stages)}] {name}{': done earlier' if p.done(name) else ''}")
+            note = ": done earlier" if p.done(name) else f": {notes[name]}" if name in notes else ""
+            print(f"  [{i}/{len(p.stages)}] {name}{note}")
         return 0
     if args.report_only:
         p.check_config()

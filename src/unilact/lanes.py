@@ -17,12 +17,22 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import IO, TYPE_CHECKING
+from typing import IO, Protocol
 
 from unilact.errors import UnilactError
 
-if TYPE_CHECKING:
-    from unilact.pipeline import Pipeline
+
+class Stages(Protocol):
+    """What a lane needs of a pipeline (unilact.pipeline.Pipeline, inside its `running()`)."""
+
+    out: Path
+    stages: list[tuple[str, Callable[[], object]]]
+
+    def done(self, name: str) -> bool: ...
+
+    def run_stage(self, head: str, name: str, fn: Callable[[], object]) -> None: ...
+
+    def reap(self, wait: bool = False) -> None: ...
 
 
 @dataclass
@@ -56,7 +66,7 @@ def exclusive(path: Path):
         yield
 
 
-def check_units(p: Pipeline, units: list[Unit]) -> None:
+def check_units(p: Stages, units: list[Unit]) -> None:
     """Every unit's stages are stages of `p`, none in two units; every need is a unit listed
     before the one needing it."""
     names, seen_stages, seen_units = {name for name, _ in p.stages}, set(), set()
@@ -71,7 +81,7 @@ def check_units(p: Pipeline, units: list[Unit]) -> None:
         seen_stages.update(u.stages)
 
 
-def run_lane(p: Pipeline, units: list[Unit], lane: int = 0, poll_s: float = 5.0,
+def run_lane(p: Stages, units: list[Unit], lane: int = 0, poll_s: float = 5.0,
              watch: Callable[[], None] | None = None) -> list[str]:  # fmt: skip
     """Run units of `p` (inside `p.running()`) until every unit is done by this lane or another;
     returns the units this lane ran. `watch()` is called between units and while waiting (it

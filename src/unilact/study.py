@@ -28,6 +28,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+import yaml
 
 from unilact.atomic import write_json_atomic
 from unilact.config import STUDY_VARIANTS, Config, dump_yaml, policy_head_line, settings_dict
@@ -37,7 +38,7 @@ from unilact.eval.oracle_plan import load_oracle_plans, oracle_plan_markdown
 from unilact.eval.study_stats import COVERS
 from unilact.eval.study_stats import percent as _pct
 from unilact.eval.study_stats import seed_mean_text as _interval
-from unilact.lanes import Unit, exclusive, run_lane
+from unilact.lanes import Unit, exclusive, run_lane, try_claim
 from unilact.pipeline import Pipeline, add_lam_stages, no_latent_cfg, with_lam_mode, with_policy_seed, write_text_atomic
 
 # Comparisons reported, in this order, for each pair whose two variants the study runs.
@@ -316,13 +317,12 @@ def build_study(out: str | Path, cfg: Config, results: str | Path | None = None,
 
 
 def run_study(p: Pipeline, results: Path | None, lane: int = 0) -> None:
-    """Run the study's stages in study.lanes processes, one torch thread each. Lane 0 (this
-    process, when started by hand) starts the others (`unilact study --lane K`, logs in
-    DIR/logs/lane-K.log), shares the units with them, waits for them, then writes the report."""
+    """Run the study's stages in study.lanes processes (one torch thread each when more than one).
+    Lane 0 (this process, when started by hand) starts the others (`unilact study --lane K`, logs
+    in DIR/logs/lane-K.log), shares the units with them, waits for them, then writes the report.
+    A single lane claims its units too: `--list` tells a running unit from an interrupted one, and
+    a second `unilact study` started on the same DIR by mistake never trains a unit the first is on."""
     lanes = p.cfg.study.lanes
-    if lanes == 1:
-        p.run()
-        return
     report = [(name, fn) for name, fn in p.stages if name not in {s for u in p.units for s in u.stages}]
     if lane > 0:
         with p.running():
@@ -343,6 +343,57 @@ def run_study(p: Pipeline, results: Path | None, lane: int = 0) -> None:
             if proc.poll() is None:  # interrupted: the other lanes stop too; their units rerun next time
                 proc.terminate()
                 proc.wait()
+
+
+def running_notes(p: Pipeline, now: float | None = None) -> dict[str, str]:
+    """{stage: what it is doing} for the stages a lane's status file marks running: for a live
+    one (its unit's claim is held) the lane, the time so far and, for a training stage, its step
+    and the time left at its rate so far; for one whose lane has gone, that it resumes."""
+    now = time.time() if now is None else now
+    unit_of = {s: u.name for u in p.units for s in u.stages}
+    notes = {}
+    for path in sorted(p.out.glob("pipeline*.json")):
+        m = re.fullmatch(r"pipeline(?:-lane(\d+))?\.json", path.name)
+        if not m:
+            continue
+        stages = json.loads(path.read_text()).get("stages", {})
+        for name, st in stages.items():
+            if st.get("state") != "running" or p.done(name) or name not in unit_of:
+                continue
+            lock = p.out / ".locks" / f"{unit_of[name]}.lock"
+            claim = try_claim(lock) if lock.is_file() else None
+            if claim is not None or not lock.is_file():
+                if claim is not None:
+                    claim.close()
+                notes[name] = "started earlier, not running now (resumes from its checkpoints)"
+                continue
+            note = f"running in lane {m[1] or 0} for {_duration(now - st['started'])}"
+            notes[name] = note + _training_note(p.out, name)
+    return notes
+
+
+def _training_note(out: Path, stage: str) -> str:
+    """'; step S of N, about T left' from a training stage's metrics.jsonl and config.yaml."""
+    m = re.fullmatch(r"(train-lam|pretrain|finetune)-(.+)", stage)
+    if not m:
+        return ""
+    run, section = {"train-lam": (out / f"lam-{m[2]}", "lam_train"), "pretrain": (out / "runs" / m[2] / "pretrain", "pretrain"),
+                    "finetune": (out / "runs" / m[2] / "finetune", "finetune")}[m[1]]  # fmt: skip
+    metrics, config = run / "metrics.jsonl", run / "config.yaml"
+    if not (metrics.is_file() and config.is_file()):
+        return ""
+    train = yaml.safe_load(config.read_text()).get(section, {})
+    last = None
+    for line in metrics.read_text().splitlines():
+        row = json.loads(line) if line.strip().startswith("{") else {}
+        if "train/samples_per_s" in row:
+            last = row
+    if last is None or "steps" not in train:
+        return ""
+    step, total = int(last["step"]), int(train["steps"])
+    steps_per_s = last["train/samples_per_s"] / (train.get("batch_size", 1) * train.get("grad_accum", 1))
+    left = f", about {_duration((total - step) / steps_per_s)} left at {steps_per_s:.2f} steps/s" if steps_per_s > 0 else ""
+    return f"; step {step:,} of {total:,}{left}"
 
 
 def _start_lane(out: Path, results: Path | None, k: int) -> tuple[subprocess.Popen, Path]:
