@@ -13,6 +13,7 @@ from test_paired import result
 from unilact.config import load_config
 from unilact.data.windows import cap_demos, demos_per_task, split_episodes
 from unilact.errors import ConfigError
+from unilact.eval.provenance import cpu_name
 from unilact.study import (
     Cell,
     build_study,
@@ -299,8 +300,9 @@ def test_a_study_exports_each_cell_and_reports_partial_results_as_partial(tmp_pa
     assert ("finetune", "none-1demos-s1", 40, False) in fake_stages  # none: pretrain + finetune steps, from scratch
     assert not list(results.glob("cells/*/*.safetensors")) and (results / "stages.json").is_file()
     times = json.loads((results / "stages.json").read_text())
-    assert set(times["finetune-none-1demos-s1"]) == {"seconds", "finished"} and "eval-none-1demos-s1" in times
+    assert set(times["finetune-none-1demos-s1"]) == {"seconds", "finished", "cpu"} and "eval-none-1demos-s1" in times
     s = json.loads((results / "study.json").read_text())
+    assert times["eval-none-1demos-s1"]["cpu"] == cpu_name() and all(s["stage_cpus"].values())  # each stage's CPU
     assert s["busy_wall_seconds"] is not None and s["busy_wall_seconds"] <= sum(s["stage_seconds"].values()) + 1e-6
     assert s["complete"] and set(s["variants"]) == {"unilact", "rgb", "none", "none-ft"}
     row = s["variants"]["unilact"]["budgets"]["1"]["seeds"][0]
@@ -365,6 +367,19 @@ def test_the_verdict_claims_only_what_the_intervals_support():
     assert "(3 policy seeds per side × 50 episodes per task)" in win and "evaluation noise only" not in win
     one = verdict(cfg, summary([("unilact", "rgb", 0.08, 0.02, 0.14)], complete=False, seeds=1))
     assert "1 policy seed per side" in one and "covers evaluation noise only" in one  # not a seed-level claim
+
+
+def test_each_budgets_sentence_says_what_is_not_measured_yet():
+    from unilact.study import budget_verdicts
+
+    cfg = load_config("cpu")  # budgets 10, all
+    s = {**summary([("unilact", "none", 0.1, 0.05, 0.15)], complete=False), "variants": {},
+         "protocol": {"training_demos_per_seen_task": 42}}
+    ten, every = budget_verdicts(cfg, s)
+    assert ten.endswith("is better on seen tasks (+10.0 points [+5.0, +15.0]) than no latent pretraining "
+                        "(4,000 steps); unseen tasks not measured yet.")  # fmt: skip
+    assert every == ("At all (≈ 42) demos per seen task, UniLACT (UniLARN latents) against no latent pretraining "
+                     "(4,000 steps): not measured yet.")
 
 
 def test_the_verdict_names_a_difference_once_when_it_holds_against_every_other_variant():
@@ -448,3 +463,20 @@ def test_list_notes_say_which_lane_runs_a_stage_its_step_and_time_left(tmp_path)
                                             "30.0 min left at 0.50 steps/s"}  # fmt: skip
     claim.close()  # the lane has gone
     assert running_notes(p, now) == {stage: "started earlier, not running now (resumes from its checkpoints)"}
+
+
+def test_the_cost_table_names_the_cpu_and_splits_stages_run_on_different_ones():
+    from unilact.study import _cost_lines
+
+    cfg = load_config("cpu_long")
+    seconds = {"finetune-none-alldemos-s0": 3600.0, "finetune-none-alldemos-s1": 1800.0, "eval-none-alldemos-s0": 600.0}
+    base = {"stage_seconds": seconds, "busy_wall_seconds": None, "complete": False,
+            "missing": [{"variant": "none"}, {"variant": "none"}]}  # fmt: skip
+    one = "\n".join(_cost_lines(cfg, {**base, "stage_cpus": dict.fromkeys(seconds, "Zen 5")}))
+    assert "Wall time of the stages on Zen 5: **1.7 h (100 min)**" in one
+    assert "| finetune none | 2 | 45.0 | 90.0 |" in one  # one row per kind
+    assert "missing cells need about 55.0 min more of fine-tuning and evaluation, on 2 lanes" in one  # (2·45+2·10)/2
+    two = "\n".join(_cost_lines(cfg, {**base, "stage_cpus": {**dict.fromkeys(seconds, "Zen 5"),
+                                                              "finetune-none-alldemos-s0": "Zen 1"}}))  # fmt: skip
+    assert "on the CPUs named in the table" in two and "| finetune none (Zen 1) | 1 | 60.0 | 60.0 |" in two
+    assert "| finetune none (Zen 5) | 1 | 30.0 | 30.0 |" in two and "missing cells need" not in two  # no mean across CPUs

@@ -36,6 +36,7 @@ import yaml
 from unilact.atomic import write_json_atomic, write_text_atomic
 from unilact.config import Config, dump_yaml, policy_head_line, settings_dict, with_defaults
 from unilact.errors import ConfigError, DatasetError, UnilactError
+from unilact.eval.provenance import cpu_name
 from unilact.lanes import Unit
 
 log = logging.getLogger(__name__)
@@ -174,7 +175,7 @@ class Pipeline:
 
     def _finish(self, name: str, head: str, seconds: float, finished: float | None = None) -> None:
         finished = time.time() if finished is None else finished
-        write_json_atomic(self.out / ".done" / f"{name}.json", {"seconds": seconds, "finished": finished})
+        write_json_atomic(self.out / ".done" / f"{name}.json", {"seconds": seconds, "finished": finished, "cpu": cpu_name()})
         self._set(name, {"state": "done", "seconds": seconds})
         print(f"{head}: done in {seconds / 60:.1f} min", flush=True)
 

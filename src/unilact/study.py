@@ -35,6 +35,7 @@ from unilact.config import STUDY_VARIANTS, Config, dump_yaml, policy_head_line, 
 from unilact.errors import ConfigError, UnilactError
 from unilact.eval.latent_transfer import load_transfers, transfer_markdown
 from unilact.eval.oracle_plan import load_oracle_plans, oracle_plan_markdown
+from unilact.eval.provenance import cpu_name
 from unilact.eval.study_stats import COVERS
 from unilact.eval.study_stats import percent as _pct
 from unilact.eval.study_stats import seed_mean_text as _interval
@@ -200,19 +201,19 @@ def export_cell(p: Pipeline, run: Path, results: Path, cell: Cell, settings: dic
         write_json_atomic(p.out / "results-folder.json", {"results": str(results.resolve())})
     # a background evaluation's own process time (the pipeline sets it before calling this); in-process: its rollouts
     mine_eval = p.status["stages"].get(f"eval-{cell.name}", {})
-    eval_time = {f"eval-{cell.name}": {k: mine_eval.get(k) for k in ("seconds", "finished")}
-                 if mine_eval.get("finished") else {"seconds": wall, "finished": finished}}  # fmt: skip
+    eval_time = {f"eval-{cell.name}": {**{k: mine_eval.get(k) for k in ("seconds", "finished")}, "cpu": cpu_name()}
+                 if mine_eval.get("finished") else {"seconds": wall, "finished": finished, "cpu": cpu_name()}}  # fmt: skip
     _merge_stage_times(results, {**done, **eval_time})
     return dest
 
 
 def _done_times(out: Path) -> dict:
-    """{stage: {"seconds", "finished"}} of the stages finished in `out` (its .done markers)."""
+    """{stage: {"seconds", "finished", "cpu"}} of the stages finished in `out` (its .done markers)."""
     times = {}
     for marker in sorted((out / ".done").glob("*.json")):
         rec = json.loads(marker.read_text())
         if marker.stem != "report" and rec.get("seconds") is not None:
-            times[marker.stem] = {"seconds": rec["seconds"], "finished": rec.get("finished")}
+            times[marker.stem] = {"seconds": rec["seconds"], "finished": rec.get("finished"), "cpu": rec.get("cpu")}
     return times
 
 
@@ -583,6 +584,7 @@ def write_study_report(out: Path, cfg: Config, results: Path | None = None) -> P
     summary = summarize_study(cfg, found)
     times = stage_times(out, results)
     summary["stage_seconds"] = {k: v["seconds"] for k, v in times.items()}
+    summary["stage_cpus"] = {k: v.get("cpu") for k, v in times.items()}  # None: recorded before CPUs were
     summary["busy_wall_seconds"] = busy_wall_seconds(times)
     summary["latent_transfer"] = load_transfers(results)
     summary["oracle_plan"] = load_oracle_plans(results)
@@ -724,17 +726,21 @@ def budget_verdicts(cfg: Config, s: dict) -> list[str]:
     rows = {(r["budget"], r["split"]): r for r in s["comparisons"] if (r["a"], r["b"]) == (a, b)}
     out = []
     for budget in (str(x) for x in cfg.study.budgets):
-        parts = []
+        parts, missing = [], []
         for split in SPLITS:
             r = rows.get((budget, split))
             if r is None or r["diff"] is None:
-                parts.append(f"{split} tasks not measured yet")
+                missing.append(split)
                 continue
             word = ("better" if r["diff"] > 0 else "worse") if r["differs"] else "no different"
             lo, hi = r["ci95"]
             parts.append(f"{word} on {split} tasks ({100 * r['diff']:+.1f} points [{100 * lo:+.1f}, {100 * hi:+.1f}])")
-        out.append(f"At {_budget_label(s, budget)} demos per seen task, {variant_label(cfg, a)} is "
-                   f"{' and '.join(parts)} than {variant_label(cfg, b)}.")  # fmt: skip
+        head = f"At {_budget_label(s, budget)} demos per seen task, {variant_label(cfg, a)}"
+        if not parts:
+            out.append(f"{head} against {variant_label(cfg, b)}: not measured yet.")
+            continue
+        rest = f"; {' and '.join(missing)} tasks not measured yet" if missing else ""
+        out.append(f"{head} is {' and '.join(parts)} than {variant_label(cfg, b)}{rest}.")
     return out
 
 
@@ -865,23 +871,29 @@ def _cost_lines(cfg: Config, s: dict) -> list[str]:
     seconds = s["stage_seconds"]
     if not seconds:
         return ["## What it cost", "", "No stage time recorded yet.", ""]
+    cpus = s.get("stage_cpus") or {}
+    named = sorted({c for c in cpus.values() if c})
+    several = len(set(cpus.get(name) for name in seconds)) > 1  # stages ran on more than one CPU (or unrecorded)
     kinds: dict[str, list[float]] = {}
     for name, sec in seconds.items():
-        kinds.setdefault(stage_kind(name), []).append(sec)
+        kind = stage_kind(name)
+        kinds.setdefault(f"{kind} ({cpus.get(name) or 'CPU not recorded'})" if several else kind, []).append(sec)
     total, busy = sum(seconds.values()), s.get("busy_wall_seconds")
+    where = (f"on {named[0]}" if named and not several else "on the CPUs named in the table" if several
+             else "(their CPU not recorded)")  # fmt: skip
     so_far = "" if s["complete"] else " so far"
     clock = (f" On the clock the study has taken **{_duration(busy)}**{so_far} (the time during which at least one "
-             "stage ran: evaluations in the background overlap the next cell's training, and the gaps between "
-             "runs of the study do not count)." if busy else "")  # fmt: skip
+             "stage ran: stages in other lanes, or an evaluation in the background, overlap, and the gaps "
+             "between runs of the study do not count)." if busy else "")  # fmt: skip
     lines = ["## What it cost", "",
-             f"Wall time of the stages on this machine: **{_duration(total)}** summed over the "
+             f"Wall time of the stages {where}: **{_duration(total)}** summed over the "
              f"{len(seconds)} stages recorded (across runs of the study `stages.json` keeps each stage's last run, so "
              f"a stage re-run by a later run, e.g. the LAMs needed again by unfinished cells, counts once).{clock}",
              "", "| stage | runs | min per run | min in all |", "|---|---|---|---|"]  # fmt: skip
     for kind, secs in kinds.items():
         lines.append(f"| {kind} | {len(secs)} | {np.mean(secs) / 60:.1f} | {sum(secs) / 60:.1f} |")
     lines.append("")
-    if s["missing"] and "eval" in kinds:
+    if s["missing"] and "eval" in kinds and not several:  # means over one CPU only
         mean = {k: float(np.mean(v)) for k, v in kinds.items()}
         train = [mean.get(f"finetune {m['variant']}", 0.0) for m in s["missing"]]
         if cfg.study.lanes > 1:  # each lane runs its cells' evaluations itself
