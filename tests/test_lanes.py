@@ -90,3 +90,16 @@ def test_units_must_name_earlier_units(tmp_path):
     p.units = [Unit("a", ["a1", "nope"])]
     with p.running(), pytest.raises(UnilactError, match="nope"):
         run_lane(p, p.units)
+
+
+def test_lane_zero_says_at_once_when_another_lane_fails(tmp_path, capsys):
+    import subprocess
+    import sys
+
+    from unilact.study import _say_when_a_lane_fails
+
+    ok = subprocess.Popen([sys.executable, "-c", "pass"])
+    bad = subprocess.Popen([sys.executable, "-c", "raise SystemExit(3)"])
+    _say_when_a_lane_fails([(ok, tmp_path / "lane-1.log"), (bad, tmp_path / "lane-2.log")], poll_s=0.05)
+    out = capsys.readouterr().out
+    assert "lane 2: failed (exit 3" in out and "lane-2.log" in out and "lane 1" not in out

@@ -22,6 +22,7 @@ import re
 import shutil
 import subprocess
 import sys
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -335,6 +336,8 @@ def run_study(p: Pipeline, results: Path | None, lane: int = 0) -> None:
         with p.running():
             for k in range(1, lanes if len(left) > 1 else 1):  # none when one unit or none is left
                 procs.append(_start_lane(p.out, results, k))
+            if procs:
+                threading.Thread(target=_say_when_a_lane_fails, args=(procs,), daemon=True).start()
             run_lane(p, p.units, 0, watch=lambda: _check_lanes(procs, wait=False))
             _check_lanes(procs, wait=True)
             for name, fn in report:
@@ -406,6 +409,20 @@ def _start_lane(out: Path, results: Path | None, k: int) -> tuple[subprocess.Pop
         proc = subprocess.Popen(cmd, stdout=log_file, stderr=subprocess.STDOUT, env={**os.environ, "OMP_NUM_THREADS": "1"})
     print(f"lane {k}: started (log {log_path})", flush=True)
     return proc, log_path
+
+
+def _say_when_a_lane_fails(procs: list[tuple[subprocess.Popen, Path]], poll_s: float = 10.0) -> None:
+    """Print at once when a lane process fails; the study stops once this lane's unit is done."""
+    said = set()
+    while len(said) < len(procs):
+        for k, (proc, log_path) in enumerate(procs, 1):
+            rc = proc.poll()
+            if rc is not None and k not in said:
+                said.add(k)
+                if rc:
+                    print(f"lane {k}: failed (exit {rc}, log {log_path}); the study stops once this lane's unit is done",
+                          flush=True)  # fmt: skip
+        time.sleep(poll_s)
 
 
 def _check_lanes(procs: list[tuple[subprocess.Popen, Path]], wait: bool) -> None:
