@@ -912,7 +912,9 @@ def _cost_lines(cfg: Config, s: dict) -> list[str]:
     lines.append("")
     if s["missing"] and "eval" in kinds and not several:  # means over one CPU only
         mean = {k: float(np.mean(v)) for k, v in kinds.items()}
-        train = [mean.get(f"finetune {m['variant']}", 0.0) for m in s["missing"]]
+        unknown = sorted({m["variant"] for m in s["missing"] if f"finetune {m['variant']}" not in mean})
+        counted = [m for m in s["missing"] if m["variant"] not in unknown]
+        train = [mean[f"finetune {m['variant']}"] for m in counted]
         if cfg.study.lanes > 1:  # each lane runs its cells' evaluations itself
             left = (sum(train) + mean["eval"] * len(train)) / cfg.study.lanes
             how = f"on {cfg.study.lanes} lanes"
@@ -920,9 +922,11 @@ def _cost_lines(cfg: Config, s: dict) -> list[str]:
             left, how = sum(max(t, mean["eval"]) for t in train), "with the evaluations in the background"
         else:
             left, how = sum(train) + mean["eval"] * len(train), "one stage at a time"
-        lines += [f"At these means the {len(s['missing'])} missing cells need about {_duration(left)} more of "
-                  f"fine-tuning and evaluation, {how} (plus the pretraining they need; a new checkout also redoes "
-                  "the collection, LAMs and labels).", ""]  # fmt: skip
+        besides = (f", besides the {len(s['missing']) - len(counted)} cells of {', '.join(unknown)}, whose fine-tuning "
+                   "has no time yet" if unknown else "")  # fmt: skip
+        lines += [f"At these means the {len(counted)} missing cells need about {_duration(left)} more of "
+                  f"fine-tuning and evaluation, {how}{besides} (plus the pretraining they need; a new checkout also "
+                  "redoes the collection, LAMs and labels).", ""]  # fmt: skip
     return lines
 
 
