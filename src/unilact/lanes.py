@@ -44,6 +44,10 @@ class Unit:
     needs: list[str] = field(default_factory=list)
 
 
+def unit_done(p: Stages, u: Unit) -> bool:
+    return all(p.done(s) for s in u.stages)
+
+
 def try_claim(path: Path) -> IO | None:
     """An exclusive flock on `path` (the open file, to keep), or None when another process holds it."""
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -54,6 +58,17 @@ def try_claim(path: Path) -> IO | None:
         f.close()
         return None
     return f
+
+
+def held_elsewhere(path: Path) -> bool:
+    """Whether another process holds the claim `path` now (False when nothing ever claimed it)."""
+    if not path.is_file():
+        return False
+    claim = try_claim(path)
+    if claim is None:
+        return True
+    claim.close()
+    return False
 
 
 @contextlib.contextmanager
@@ -93,11 +108,8 @@ def run_lane(p: Stages, units: list[Unit], lane: int = 0, poll_s: float = 5.0,
     held: dict[str, IO] = {}  # unit -> its claim, kept until its stages are all done
     ran: list[str] = []
 
-    def done(u: Unit) -> bool:
-        return all(p.done(s) for s in u.stages)
-
     for u in units:  # what an earlier run finished, as a single process would say it
-        if done(u):
+        if unit_done(p, u):
             for s in u.stages:
                 print(f"[{number[s]}/{len(p.stages)}] {s}: done earlier, skipped", flush=True)
     said_waiting = False
@@ -105,14 +117,14 @@ def run_lane(p: Stages, units: list[Unit], lane: int = 0, poll_s: float = 5.0,
         if watch is not None:
             watch()
         p.reap(wait=False)  # a background evaluation that ended is finished (and its unit marked done)
-        for name in [n for n in held if done(by_name[n])]:
+        for name in [n for n in held if unit_done(p, by_name[n])]:
             held.pop(name).close()
-        todo = [u for u in units if not done(u)]
+        todo = [u for u in units if not unit_done(p, u)]
         if not todo:
             break
         unit, claim = None, None
         for u in todo:
-            if u.name in held or not all(done(by_name[n]) for n in u.needs):
+            if u.name in held or not all(unit_done(p, by_name[n]) for n in u.needs):
                 continue
             claim = try_claim(locks / f"{u.name}.lock")
             if claim is not None:
@@ -128,7 +140,7 @@ def run_lane(p: Stages, units: list[Unit], lane: int = 0, poll_s: float = 5.0,
             continue
         said_waiting = False
         held[unit.name] = claim
-        if done(unit):  # finished by another lane between our look and our claim
+        if unit_done(p, unit):  # finished by another lane between our look and our claim
             continue
         ran.append(unit.name)
         for s in unit.stages:

@@ -119,7 +119,7 @@ class Pipeline:
         with self.running():
             for i, (name, fn) in enumerate(self.stages, 1):
                 self.run_stage(f"[{i}/{len(self.stages)}] {name}", name, fn)
-            self._reap(wait=True)
+            self.reap(wait=True)
         return self.status
 
     @contextlib.contextmanager
@@ -146,7 +146,7 @@ class Pipeline:
         """One stage (inside `running`): skipped when marked done, launched when a background
         stage, else run here and marked done."""
         wait = name in self.background or name in self.barriers
-        self._reap(wait)
+        self.reap(wait)
         if wait:
             self._share_cores(False)
         if self.done(name):
@@ -164,14 +164,6 @@ class Pipeline:
         t0 = time.perf_counter()
         fn()
         self._finish(name, head, round(time.perf_counter() - t0, 1))
-
-    def reap(self, wait: bool = False) -> None:
-        """Finish the background stage if its process has ended (with `wait`: once it has)."""
-        self._reap(wait)
-
-    @property
-    def background_running(self) -> bool:
-        return self._job is not None
 
     def _finish(self, name: str, head: str, seconds: float, finished: float | None = None) -> None:
         finished = time.time() if finished is None else finished
@@ -197,13 +189,13 @@ class Pipeline:
         """Block until the background process has marked its stage `need` done."""
         while not self.done(need):
             if self._job is None or self._job.proc.poll() is not None:
-                self._reap(wait=True)  # raises if the background stage failed
+                self.reap(wait=True)  # raises if the background stage failed
                 if not self.done(need):
                     raise UnilactError(f"stage {name} needs {need}, which no background stage of this run made")
                 return
             time.sleep(1.0)
 
-    def _reap(self, wait: bool) -> None:
+    def reap(self, wait: bool = False) -> None:
         """Finish the background stage if its process has ended (or wait for it, with `wait`)."""
         job = self._job
         if job is None or (not wait and job.proc.poll() is None):

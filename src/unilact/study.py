@@ -40,7 +40,7 @@ from unilact.eval.provenance import cpu_name
 from unilact.eval.study_stats import COVERS
 from unilact.eval.study_stats import percent as _pct
 from unilact.eval.study_stats import seed_mean_text as _interval
-from unilact.lanes import Unit, exclusive, run_lane, try_claim
+from unilact.lanes import Unit, exclusive, held_elsewhere, run_lane, unit_done
 from unilact.pipeline import Pipeline, add_lam_stages, no_latent_cfg, with_lam_mode, with_policy_seed, write_text_atomic
 
 # Comparisons reported, in this order, for each pair whose two variants the study runs.
@@ -202,8 +202,9 @@ def export_cell(p: Pipeline, run: Path, results: Path, cell: Cell, settings: dic
         write_json_atomic(p.out / "results-folder.json", {"results": str(results.resolve())})
     # a background evaluation's own process time (the pipeline sets it before calling this); in-process: its rollouts
     mine_eval = p.status["stages"].get(f"eval-{cell.name}", {})
-    eval_time = {f"eval-{cell.name}": {**{k: mine_eval.get(k) for k in ("seconds", "finished")}, "cpu": cpu_name()}
-                 if mine_eval.get("finished") else {"seconds": wall, "finished": finished, "cpu": cpu_name()}}  # fmt: skip
+    took = ({k: mine_eval.get(k) for k in ("seconds", "finished")} if mine_eval.get("finished")
+            else {"seconds": wall, "finished": finished})  # fmt: skip
+    eval_time = {f"eval-{cell.name}": {**took, "cpu": cpu_name()}}
     _merge_stage_times(results, {**done, **eval_time})
     return dest
 
@@ -324,13 +325,13 @@ def run_study(p: Pipeline, results: Path | None, lane: int = 0) -> None:
     in DIR/logs/lane-K.log), shares the units with them, waits for them, then writes the report.
     A single lane claims its units too: `--list` tells a running unit from an interrupted one, and
     a second `unilact study` started on the same DIR by mistake never trains a unit the first is on."""
-    lanes = p.cfg.study.lanes
-    report = [(name, fn) for name, fn in p.stages if name not in {s for u in p.units for s in u.stages}]
     if lane > 0:
         with p.running():
             run_lane(p, p.units, lane)
         return
-    left = [u for u in p.units if not all(p.done(s) for s in u.stages)]
+    lanes = p.cfg.study.lanes
+    report = [(name, fn) for name, fn in p.stages if name not in {s for u in p.units for s in u.stages}]
+    left = [u for u in p.units if not unit_done(p, u)]
     procs = []
     try:
         with p.running():
@@ -364,11 +365,7 @@ def running_notes(p: Pipeline, now: float | None = None) -> dict[str, str]:
         for name, st in stages.items():
             if st.get("state") != "running" or p.done(name) or name not in unit_of:
                 continue
-            lock = p.out / ".locks" / f"{unit_of[name]}.lock"
-            claim = try_claim(lock) if lock.is_file() else None
-            if claim is not None or not lock.is_file():
-                if claim is not None:
-                    claim.close()
+            if not held_elsewhere(p.out / ".locks" / f"{unit_of[name]}.lock"):
                 notes[name] = "started earlier, not running now (resumes from its checkpoints)"
                 continue
             note = f"running in lane {m[1] or 0} for {_duration(now - st['started'])}"
