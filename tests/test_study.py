@@ -453,6 +453,8 @@ def test_list_notes_say_which_lane_runs_a_stage_its_step_and_time_left(tmp_path)
     p = build_study(tmp_path, load_config("smoke"), progress=False)
     stage, now = "finetune-none-alldemos-s0", 1_000_000.0
     tmp_path.joinpath("pipeline-lane1.json").write_text(json.dumps({"stages": {stage: {"state": "running", "started": now - 3600}}}))
+    # lane 0 ran it first, was stopped, and lane 1 resumed it: the later start is the live one
+    tmp_path.joinpath("pipeline.json").write_text(json.dumps({"stages": {stage: {"state": "running", "started": now - 9000}}}))
     run = tmp_path / "runs" / "none-alldemos-s0" / "finetune"
     run.mkdir(parents=True)
     run.joinpath("config.yaml").write_text("finetune:\n  steps: 1000\n  batch_size: 8\n  grad_accum: 1\n")

@@ -356,20 +356,21 @@ def running_notes(p: Pipeline, now: float | None = None) -> dict[str, str]:
     and the time left at its rate so far; for one whose lane has gone, that it resumes."""
     now = time.time() if now is None else now
     unit_of = {s: u.name for u in p.units for s in u.stages}
-    notes = {}
+    latest: dict[str, tuple[float, str]] = {}  # stage -> (started, lane): a stage resumed by another lane is in both files
     for path in sorted(p.out.glob("pipeline*.json")):
         m = re.fullmatch(r"pipeline(?:-lane(\d+))?\.json", path.name)
         if not m:
             continue
-        stages = json.loads(path.read_text()).get("stages", {})
-        for name, st in stages.items():
-            if st.get("state") != "running" or p.done(name) or name not in unit_of:
-                continue
-            if not held_elsewhere(p.out / ".locks" / f"{unit_of[name]}.lock"):
-                notes[name] = "started earlier, not running now (resumes from its checkpoints)"
-                continue
-            note = f"running in lane {m[1] or 0} for {_duration(now - st['started'])}"
-            notes[name] = note + _training_note(p.out, name)
+        for name, st in json.loads(path.read_text()).get("stages", {}).items():
+            if st.get("state") == "running" and name in unit_of and not p.done(name):
+                if name not in latest or st["started"] > latest[name][0]:
+                    latest[name] = (st["started"], m[1] or "0")
+    notes = {}
+    for name, (started, lane) in latest.items():
+        if not held_elsewhere(p.out / ".locks" / f"{unit_of[name]}.lock"):
+            notes[name] = "started earlier, not running now (resumes from its checkpoints)"
+        else:
+            notes[name] = f"running in lane {lane} for {_duration(now - started)}" + _training_note(p.out, name)
     return notes
 
 
