@@ -32,6 +32,8 @@ def test_interrupted_pipeline_resumes_at_the_interrupted_stage(tmp_path, capsys)
     assert status["stages"]["a"]["state"] == "done" and status["stages"]["b"]["state"] == "running"
     make(tmp_path, calls).run()
     assert calls == ["a", "b", "c"]  # a was not run again
+    marks = {n: json.loads((tmp_path / ".done" / f"{n}.json").read_text()) for n in ("b", "c")}
+    assert marks["b"]["resumed"] is True and "resumed" not in marks["c"]  # b's time is the second run's part only
     out = capsys.readouterr().out
     assert "[1/3] a: done earlier, skipped" in out
     make(tmp_path, calls).run()

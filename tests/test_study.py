@@ -483,6 +483,11 @@ def test_the_cost_table_names_the_cpu_and_splits_stages_run_on_different_ones():
     unknown = "\n".join(_cost_lines(cfg, {**base, "stage_cpus": dict.fromkeys(seconds, "Zen 5"),
                                           "missing": [{"variant": "none"}, {"variant": "rgb"}]}))  # fmt: skip
     assert ("the 1 missing cells need about 27.5 min more of fine-tuning and evaluation, on 2 lanes, besides the 1 "
-            "cells of rgb, whose fine-tuning has no time yet") in unknown  # not counted as 0
+            "cells of rgb, whose fine-tuning has no uninterrupted run timed yet") in unknown  # not counted as 0
     assert "on the CPUs named in the table" in two and "| finetune none (Zen 1) | 1 | 60.0 | 60.0 |" in two
     assert "| finetune none (Zen 5) | 1 | 30.0 | 30.0 |" in two and "missing cells need" not in two  # no mean across CPUs
+    resumed = "\n".join(_cost_lines(cfg, {**base, "stage_cpus": dict.fromkeys(seconds, "Zen 5"),
+                                           "stage_resumed": ["finetune-none-alldemos-s1"]}))  # fmt: skip
+    assert "| finetune none | 1 (+1 resumed) | 60.0 | 90.0 |" in resumed  # the mean is the uninterrupted run's
+    assert "1 stages were stopped and resumed" in resumed
+    assert "missing cells need about 1.2 h (70 min) more" in resumed  # (2·60+2·10)/2

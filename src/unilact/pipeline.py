@@ -51,6 +51,7 @@ class _Job:
     proc: subprocess.Popen
     log: Path
     t0: float
+    resumed: bool = False  # an earlier run started this stage and stopped before it finished
     ended: float | None = None  # perf_counter and wall clock when the process exited, set by a watcher
     ended_wall: float | None = None  # thread: the stage's time is its own, not until the run next looks
     watcher: threading.Thread | None = None
@@ -160,14 +161,25 @@ class Pipeline:
         if name in self.needs:
             self._wait_for(name, self.needs[name])
         print(f"{head} ...", flush=True)
+        resumed = self.started_before(name)
         self._set(name, {"state": "running", "started": time.time()})
         t0 = time.perf_counter()
         fn()
-        self._finish(name, head, round(time.perf_counter() - t0, 1))
+        self._finish(name, head, round(time.perf_counter() - t0, 1), resumed=resumed)
 
-    def _finish(self, name: str, head: str, seconds: float, finished: float | None = None) -> None:
+    def started_before(self, name: str) -> bool:
+        """Whether a run (of this process's lane or another's) started stage `name` and stopped
+        before finishing it: this run resumes it, and its time is this run's part only."""
+        for path in self.out.glob("pipeline*.json"):
+            st = json.loads(path.read_text()).get("stages", {}).get(name, {})
+            if st.get("state") in ("running", "failed"):
+                return True
+        return False
+
+    def _finish(self, name: str, head: str, seconds: float, finished: float | None = None, resumed: bool = False) -> None:
         finished = time.time() if finished is None else finished
-        write_json_atomic(self.out / ".done" / f"{name}.json", {"seconds": seconds, "finished": finished, "cpu": cpu_name()})
+        mark = {"seconds": seconds, "finished": finished, "cpu": cpu_name()} | ({"resumed": True} if resumed else {})
+        write_json_atomic(self.out / ".done" / f"{name}.json", mark)
         self._set(name, {"state": "done", "seconds": seconds})
         print(f"{head}: done in {seconds / 60:.1f} min", flush=True)
 
@@ -178,7 +190,7 @@ class Pipeline:
         env = {**os.environ, "OMP_NUM_THREADS": "1"}
         with open(log_path, "w") as log_file:
             proc = subprocess.Popen(cmd, stdout=log_file, stderr=subprocess.STDOUT, env=env)
-        self._job = _Job(name, head, proc, log_path, time.perf_counter())
+        self._job = _Job(name, head, proc, log_path, time.perf_counter(), self.started_before(name))
         self._job.watcher = threading.Thread(target=self._job.watch, daemon=True)
         self._job.watcher.start()
         self._share_cores(True)
@@ -214,7 +226,7 @@ class Pipeline:
         then = self.background[job.name]
         if then is not None:
             then()
-        self._finish(job.name, job.head, seconds, job.ended_wall)
+        self._finish(job.name, job.head, seconds, job.ended_wall, job.resumed)
 
     def _share_cores(self, background: bool) -> None:
         """From a background stage (one torch thread) to the next stage that waits for it, this

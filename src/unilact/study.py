@@ -215,7 +215,8 @@ def _done_times(out: Path) -> dict:
     for marker in sorted((out / ".done").glob("*.json")):
         rec = json.loads(marker.read_text())
         if marker.stem != "report" and rec.get("seconds") is not None:
-            times[marker.stem] = {"seconds": rec["seconds"], "finished": rec.get("finished"), "cpu": rec.get("cpu")}
+            times[marker.stem] = {"seconds": rec["seconds"], "finished": rec.get("finished"), "cpu": rec.get("cpu"),
+                                  "resumed": rec.get("resumed", False)}  # fmt: skip
     return times
 
 
@@ -600,6 +601,7 @@ def write_study_report(out: Path, cfg: Config, results: Path | None = None) -> P
     times = stage_times(out, results)
     summary["stage_seconds"] = {k: v["seconds"] for k, v in times.items()}
     summary["stage_cpus"] = {k: v.get("cpu") for k, v in times.items()}  # None: recorded before CPUs were
+    summary["stage_resumed"] = sorted(k for k, v in times.items() if v.get("resumed"))  # seconds: the last run's part
     summary["busy_wall_seconds"] = busy_wall_seconds(times)
     summary["latent_transfer"] = load_transfers(results)
     summary["oracle_plan"] = load_oracle_plans(results)
@@ -889,10 +891,14 @@ def _cost_lines(cfg: Config, s: dict) -> list[str]:
     cpus = s.get("stage_cpus") or {}
     named = sorted({c for c in cpus.values() if c})
     several = len(set(cpus.get(name) for name in seconds)) > 1  # stages ran on more than one CPU (or unrecorded)
-    kinds: dict[str, list[float]] = {}
+    resumed = set(s.get("stage_resumed") or [])
+    kinds: dict[str, list[float]] = {}  # kind -> seconds of its uninterrupted runs
+    parts: dict[str, list[float]] = {}  # kind -> seconds of its resumed runs' last part
     for name, sec in seconds.items():
         kind = stage_kind(name)
-        kinds.setdefault(f"{kind} ({cpus.get(name) or 'CPU not recorded'})" if several else kind, []).append(sec)
+        kind = f"{kind} ({cpus.get(name) or 'CPU not recorded'})" if several else kind
+        kinds.setdefault(kind, [])
+        (parts.setdefault(kind, []) if name in resumed else kinds[kind]).append(sec)
     total, busy = sum(seconds.values()), s.get("busy_wall_seconds")
     where = (f"on {named[0]}" if named and not several else "on the CPUs named in the table" if several
              else "(their CPU not recorded)")  # fmt: skip
@@ -906,10 +912,17 @@ def _cost_lines(cfg: Config, s: dict) -> list[str]:
              f"a stage re-run by a later run, e.g. the LAMs needed again by unfinished cells, counts once).{clock}",
              "", "| stage | runs | min per run | min in all |", "|---|---|---|---|"]  # fmt: skip
     for kind, secs in kinds.items():
-        lines.append(f"| {kind} | {len(secs)} | {np.mean(secs) / 60:.1f} | {sum(secs) / 60:.1f} |")
+        part = parts.get(kind, [])
+        runs = f"{len(secs)}" + (f" (+{len(part)} resumed)" if part else "")
+        per_run = f"{np.mean(secs) / 60:.1f}" if secs else "–"
+        lines.append(f"| {kind} | {runs} | {per_run} | {(sum(secs) + sum(part)) / 60:.1f} |")
     lines.append("")
-    if s["missing"] and "eval" in kinds and not several:  # means over one CPU only
-        mean = {k: float(np.mean(v)) for k, v in kinds.items()}
+    if resumed:
+        lines += [f"{len(resumed & set(seconds))} stages were stopped and resumed from their checkpoints by a later run "
+                  "(`resumed` in the table): only that run's part of their time was recorded, so the sums undercount "
+                  "them and the per-run means leave them out.", ""]  # fmt: skip
+    if s["missing"] and kinds.get("eval") and not several:  # means over one CPU only
+        mean = {k: float(np.mean(v)) for k, v in kinds.items() if v}
         unknown = sorted({m["variant"] for m in s["missing"] if f"finetune {m['variant']}" not in mean})
         counted = [m for m in s["missing"] if m["variant"] not in unknown]
         train = [mean[f"finetune {m['variant']}"] for m in counted]
@@ -921,7 +934,7 @@ def _cost_lines(cfg: Config, s: dict) -> list[str]:
         else:
             left, how = sum(train) + mean["eval"] * len(train), "one stage at a time"
         besides = (f", besides the {len(s['missing']) - len(counted)} cells of {', '.join(unknown)}, whose fine-tuning "
-                   "has no time yet" if unknown else "")  # fmt: skip
+                   "has no uninterrupted run timed yet" if unknown else "")  # fmt: skip
         lines += [f"At these means the {len(counted)} missing cells need about {_duration(left)} more of "
                   f"fine-tuning and evaluation, {how}{besides} (plus the pretraining they need; a new checkout also "
                   "redoes the collection, LAMs and labels).", ""]  # fmt: skip
