@@ -404,7 +404,7 @@ def _start_lane(out: Path, results: Path | None, k: int) -> tuple[subprocess.Pop
     log_path.parent.mkdir(parents=True, exist_ok=True)
     cmd = [sys.executable, "-m", "unilact.cli", "study", "--preset", str(out / "config.yaml"), "--out", str(out),
            "--quiet", "--lane", str(k)] + (["--results", str(results)] if results else [])  # fmt: skip
-    with open(log_path, "w") as log_file:
+    with open(log_path, "a") as log_file:  # a resumed study keeps what the lane's earlier runs said
         proc = subprocess.Popen(cmd, stdout=log_file, stderr=subprocess.STDOUT, env={**os.environ, "OMP_NUM_THREADS": "1"})
     print(f"lane {k}: started (log {log_path})", flush=True)
     return proc, log_path
