@@ -489,5 +489,5 @@ def test_the_cost_table_names_the_cpu_and_splits_stages_run_on_different_ones():
     resumed = "\n".join(_cost_lines(cfg, {**base, "stage_cpus": dict.fromkeys(seconds, "Zen 5"),
                                            "stage_resumed": ["finetune-none-alldemos-s1"]}))  # fmt: skip
     assert "| finetune none | 1 (+1 resumed) | 60.0 | 90.0 |" in resumed  # the mean is the uninterrupted run's
-    assert "1 stages were stopped and resumed" in resumed
+    assert "1 stage was stopped and resumed" in resumed
     assert "missing cells need about 1.2 h (70 min) more" in resumed  # (2·60+2·10)/2

@@ -192,7 +192,9 @@ def export_cell(p: Pipeline, run: Path, results: Path, cell: Cell, settings: dic
     finished = time.time()
     record = {"cell": dataclasses.asdict(cell), "demos_per_task": meta.get("demos_per_task"),
               "train_episodes": len(meta.get("train_episodes", [])), "val_episodes": len(meta.get("val_episodes", [])),
-              "seconds": {**mine, f"eval-{cell.name}": wall}, "git": _git_revision(), "finished": finished,
+              "seconds": {**mine, f"eval-{cell.name}": wall},
+              "resumed": sorted(k for k in mine if done.get(k, {}).get("resumed")),  # seconds: the last run's part
+              "git": _git_revision(), "finished": finished,
               "torch_threads": torch.get_num_threads(),  # results are bit-identical only at the same count
               "settings": settings}  # fmt: skip
     write_json_atomic(tmp / "cell.json", record)
@@ -918,9 +920,10 @@ def _cost_lines(cfg: Config, s: dict) -> list[str]:
         lines.append(f"| {kind} | {runs} | {per_run} | {(sum(secs) + sum(part)) / 60:.1f} |")
     lines.append("")
     if resumed:
-        lines += [f"{len(resumed & set(seconds))} stages were stopped and resumed from their checkpoints by a later run "
-                  "(`resumed` in the table): only that run's part of their time was recorded, so the sums undercount "
-                  "them and the per-run means leave them out.", ""]  # fmt: skip
+        n = len(resumed & set(seconds))
+        lines += [f"{n} {'stage was' if n == 1 else 'stages were'} stopped and resumed from checkpoints by a later run "
+                  "(`resumed` in the table): only that run's part of the time was recorded, so the sums undercount "
+                  "it and the per-run means leave it out.", ""]  # fmt: skip
     if s["missing"] and kinds.get("eval") and not several:  # means over one CPU only
         mean = {k: float(np.mean(v)) for k, v in kinds.items() if v}
         unknown = sorted({m["variant"] for m in s["missing"] if f"finetune {m['variant']}" not in mean})
