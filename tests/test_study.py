@@ -317,6 +317,8 @@ def test_a_study_exports_each_cell_and_reports_partial_results_as_partial(tmp_pa
     assert "- At 1 demos per seen task, UniLACT (UniLARN latents) is " in text and "than no latent pretraining" in text
     assert "| UniLACT (UniLARN latents) | 1 | 0 | " in text and "## Unseen tasks: successes per policy" in text
     assert s["unseen_successes"]["none"]["all"]["1"]["drawer-close-v3"][1] == 20
+    assert "reach-v3" in s["seen_successes"]["none"]["all"]["1"] and "drawer-close-v3" not in s["seen_successes"]["none"]["all"]["1"]
+    assert "## Seen tasks: successes per policy" in text
     assert "| UniLACT (UniLARN latents), seed 1 | seen tasks | 8 | 0.500 | 0.750 | 0.250 | 0.125 |" in text
     assert "| RGB-only latents (Moto-style), seed 0 | unseen tasks | 0 | – |" in text
     assert "| unilact-1demos-s0 | seen tasks | 8 | 0.1000 | 0.2000 | 0.3000 | 0.4000 |" in text  # the oracle plan

@@ -218,7 +218,7 @@ def _done_times(out: Path) -> dict:
         rec = json.loads(marker.read_text())
         if marker.stem != "report" and rec.get("seconds") is not None:
             times[marker.stem] = {"seconds": rec["seconds"], "finished": rec.get("finished"), "cpu": rec.get("cpu"),
-                                  "resumed": rec.get("resumed", False)}  # fmt: skip
+                                  **({"resumed": True} if rec.get("resumed") else {})}  # fmt: skip
     return times
 
 
@@ -482,7 +482,8 @@ def summarize_study(cfg: Config, found: dict[Cell, dict]) -> dict:
     return {"complete": not missing, "cells_expected": len(cells), "cells_finished": len(cells) - len(missing),
             "missing": missing, "units": "success fractions in [0, 1]; ci95 = [lo, hi]",
             "variants": variants, "comparisons": comparisons(cfg, found), "per_task": per_task(cfg, found),
-            "seed_sigma": seed_sigma(cfg, found), "unseen_successes": unseen_successes(cfg, found),
+            "seed_sigma": seed_sigma(cfg, found), "unseen_successes": task_successes(cfg, found),
+            "seen_successes": task_successes(cfg, found, seen=True),
             "lam_seed": cfg.lam_train.seed, "protocol": _protocol(cfg)}  # fmt: skip
 
 
@@ -726,7 +727,7 @@ def study_markdown(cfg: Config, s: dict) -> str:
     lines += [f"**Verdict.** {verdict(cfg, s)}", ""]
     lines += [f"- {line}" for line in budget_verdicts(cfg, s)] + [""]
     lines += _protocol_lines(cfg, s) + _success_lines(cfg, s) + _comparison_lines(cfg, s) + _sigma_lines(cfg, s)
-    lines += _unseen_lines(cfg, s)
+    lines += _task_lines(cfg, s, seen=True) + _task_lines(cfg, s)
     lines += transfer_markdown(s.get("latent_transfer") or {}, {v: variant_label(cfg, v) for v in cfg.study.variants})
     lines += oracle_plan_markdown(s.get("oracle_plan") or {})
     lines += ["## Plots", "", "![success vs demos per task](success_vs_demos.png)", "",
@@ -763,21 +764,23 @@ def budget_verdicts(cfg: Config, s: dict) -> list[str]:
     return out
 
 
-def unseen_successes(cfg: Config, found: dict) -> dict:
-    """{variant: {budget: {seed: {task: [successes, episodes]}}}} on the unseen tasks."""
+def task_successes(cfg: Config, found: dict, seen: bool = False) -> dict:
+    """{variant: {budget: {seed: {task: [successes, episodes]}}}} on the unseen tasks (`seen`: the seen ones)."""
     out: dict = {}
     for c, f in found.items():
-        tasks = {t: [r["successes"], r["episodes"]] for t, r in f["eval"]["tasks"].items() if not r["seen"]}
+        tasks = {t: [r["successes"], r["episodes"]] for t, r in f["eval"]["tasks"].items() if r["seen"] == seen}
         out.setdefault(c.variant, {}).setdefault(str(c.budget), {})[str(c.seed)] = tasks
     return out
 
 
-def _unseen_lines(cfg: Config, s: dict) -> list[str]:
-    table = s.get("unseen_successes") or {}
-    tasks = sorted({t for v in table.values() for b in v.values() for r in b.values() for t in r})
-    lines = ["## Unseen tasks: successes per policy", "",
-             "Successes of the evaluation episodes on each task that had action-free video only (no policy "
-             "saw an action on it).", ""]  # fmt: skip
+def _task_lines(cfg: Config, s: dict, seen: bool = False) -> list[str]:
+    table = s.get("seen_successes" if seen else "unseen_successes") or {}
+    tasks = list(dict.fromkeys(t for v in table.values() for b in v.values() for r in b.values() for t in r))
+    lines = (["## Seen tasks: successes per policy", "",
+              "Successes of the evaluation episodes on each task with action-labelled demos.", ""] if seen else
+             ["## Unseen tasks: successes per policy", "",
+              "Successes of the evaluation episodes on each task that had action-free video only (no policy "
+              "saw an action on it).", ""])  # fmt: skip
     if not tasks:
         return [*lines, "No finished cell yet.", ""]
     lines += [f"| variant | demos per task | seed | {' | '.join(tasks)} |", "|---|---|---|" + "---|" * len(tasks)]
