@@ -167,14 +167,15 @@ class Pipeline:
         fn()
         self._finish(name, head, round(time.perf_counter() - t0, 1), resumed=resumed)
 
+    def statuses(self) -> dict[str, dict]:
+        """{status file name: its stages} of every process that ran stages in `out` (this one, the
+        study's other lanes, the pipeline's baselines)."""
+        return {path.name: json.loads(path.read_text()).get("stages", {}) for path in sorted(self.out.glob("pipeline*.json"))}
+
     def started_before(self, name: str) -> bool:
         """Whether a run (of this process's lane or another's) started stage `name` and stopped
         before finishing it: this run resumes it, and its time is this run's part only."""
-        for path in self.out.glob("pipeline*.json"):
-            st = json.loads(path.read_text()).get("stages", {}).get(name, {})
-            if st.get("state") in ("running", "failed"):
-                return True
-        return False
+        return any(st.get(name, {}).get("state") in ("running", "failed") for st in self.statuses().values())
 
     def _finish(self, name: str, head: str, seconds: float, finished: float | None = None, resumed: bool = False) -> None:
         finished = time.time() if finished is None else finished

@@ -360,11 +360,11 @@ def running_notes(p: Pipeline, now: float | None = None) -> dict[str, str]:
     now = time.time() if now is None else now
     unit_of = {s: u.name for u in p.units for s in u.stages}
     latest: dict[str, tuple[float, str]] = {}  # stage -> (started, lane): a stage resumed by another lane is in both files
-    for path in sorted(p.out.glob("pipeline*.json")):
-        m = re.fullmatch(r"pipeline(?:-lane(\d+))?\.json", path.name)
+    for file_name, stages in p.statuses().items():
+        m = re.fullmatch(r"pipeline(?:-lane(\d+))?\.json", file_name)
         if not m:
             continue
-        for name, st in json.loads(path.read_text()).get("stages", {}).items():
+        for name, st in stages.items():
             if st.get("state") == "running" and name in unit_of and not p.done(name):
                 if name not in latest or st["started"] > latest[name][0]:
                     latest[name] = (st["started"], m[1] or "0")
