@@ -2,6 +2,7 @@
 
 import dataclasses
 import json
+import re
 import shutil
 import zlib
 from types import SimpleNamespace
@@ -319,6 +320,9 @@ def test_a_study_exports_each_cell_and_reports_partial_results_as_partial(tmp_pa
     assert s["unseen_successes"]["none"]["all"]["1"]["drawer-close-v3"][1] == 20
     assert "reach-v3" in s["seen_successes"]["none"]["all"]["1"] and "drawer-close-v3" not in s["seen_successes"]["none"]["all"]["1"]
     assert "## Seen tasks: successes per policy" in text
+    row = re.search(r"\| UniLACT \(UniLARN latents\) \| 1 \| 2 of 2 \| (\S+) \[(\S+), (\S+)\] \| .+ \| (\S+) \(s0\), (\S+) \(s1\) \|", text)
+    mean, lo, hi, s0, s1 = map(float, row.groups())  # the seeds' own seen means beside their mean, the interval cut
+    assert s0 != s1 and mean == pytest.approx((s0 + s1) / 2, abs=0.051) and 0 <= lo <= mean <= hi <= 100
     assert "| UniLACT (UniLARN latents), seed 1 | seen tasks | 8 | 0.500 | 0.750 | 0.250 | 0.125 |" in text
     assert "| RGB-only latents (Moto-style), seed 0 | unseen tasks | 0 | – |" in text
     assert "| unilact-1demos-s0 | seen tasks | 8 | 0.1000 | 0.2000 | 0.3000 | 0.4000 |" in text  # the oracle plan

@@ -821,13 +821,17 @@ def _protocol_lines(cfg: Config, s: dict) -> list[str]:
 def _success_lines(cfg: Config, s: dict) -> list[str]:
     lines = ["## Success rates (%)", "",
              "Mean over policy seeds of the mean over tasks; in brackets the 95% Student-t interval over seeds, "
-             "mean ± t(0.975, S−1) · sd / √S.", "",
-             "| variant | demos per task | seeds | seen | unseen | overall |", "|---|---|---|---|---|---|"]  # fmt: skip
+             "mean ± t(0.975, S−1) · sd / √S, cut to [0, 100] (at two or three seeds it can pass either end); "
+             "then each seed's own seen mean.", "",
+             "| variant | demos per task | seeds | seen | unseen | overall | seen per seed |",
+             "|---|---|---|---|---|---|---|"]  # fmt: skip
     for entry in s["variants"].values():
         for b, cell in entry["budgets"].items():
             m = cell["mean"]
+            per_seed = ", ".join(f"{_pct(r['seen'])} (s{r['seed']})" for r in cell["seeds"]) or "–"
             lines.append(f"| {entry['label']} | {_budget_label(s, b)} | {len(cell['seeds'])} of {cell['seeds_expected']} "
-                         f"| {_interval(m['seen'])} | {_interval(m['unseen'])} | {_interval(m['overall'])} |")  # fmt: skip
+                         f"| {_interval(m['seen'], cut=True)} | {_interval(m['unseen'], cut=True)} "
+                         f"| {_interval(m['overall'], cut=True)} | {per_seed} |")  # fmt: skip
     return [*lines, ""]
 
 
