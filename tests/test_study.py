@@ -21,6 +21,7 @@ from unilact.study import (
     busy_wall_seconds,
     cell_config,
     cell_settings,
+    stage_kind,
     study_cells,
     study_config,
     verdict,
@@ -351,6 +352,13 @@ def test_a_study_exports_each_cell_and_reports_partial_results_as_partial(tmp_pa
                  "--results", str(results), "--list"]) == 0  # fmt: skip
     listing = capsys.readouterr().out
     assert "16 cells, 14 finished" in listing and "eval-rgb-alldemos-s1" in listing and "eval-unilact" not in listing
+
+
+def test_the_cost_table_groups_each_kind_of_stage():
+    names = ["finetune-none-ft-10demos-s2", "eval-rgb-alldemos-s0", "pretrain-unilact-s1", "oracle-plan-rgb-10demos-s0",
+             "oracle-plan-unilact-alldemos-s1", "transfer-unilact-s1", "transfer-rgb-s0", "train-lam-unilarn"]
+    assert [stage_kind(n) for n in names] == ["finetune none-ft", "eval", "pretrain unilact", "oracle-plan",
+                                              "oracle-plan", "transfer", "transfer", "train-lam-unilarn"]  # fmt: skip
 
 
 def summary(rows: list[tuple[str, str, float, float, float]], complete=True, seeds=3) -> dict:

@@ -885,10 +885,13 @@ def _sigma_lines(cfg: Config, s: dict) -> list[str]:
 
 
 def stage_kind(name: str) -> str:
-    """`finetune-none-ft-10demos-s2` -> `finetune none-ft`, `eval-…` -> `eval`, `pretrain-rgb-s1` -> `pretrain rgb`."""
-    m = re.match(r"(finetune|eval)-(.+)-\w+demos-s\d+$", name)
+    """`finetune-none-ft-10demos-s2` -> `finetune none-ft`, `eval-…` -> `eval`, `pretrain-rgb-s1` -> `pretrain rgb`,
+    `oracle-plan-rgb-10demos-s0` -> `oracle-plan`, `transfer-unilact-s1` -> `transfer` (the diagnostics)."""
+    m = re.match(r"(finetune|eval|oracle-plan)-(.+)-\w+demos-s\d+$", name)
     if m:
-        return "eval" if m[1] == "eval" else f"finetune {m[2]}"
+        return m[1] if m[1] != "finetune" else f"finetune {m[2]}"
+    if re.match(r"transfer-.+-s\d+$", name):
+        return "transfer"
     m = re.match(r"pretrain-(.+)-s\d+$", name)
     return f"pretrain {m[1]}" if m else name
 
