@@ -311,6 +311,7 @@ def test_a_study_exports_each_cell_and_reports_partial_results_as_partial(tmp_pa
     assert set(row) >= {"seed", "seen", "unseen", "overall", "episodes_per_task"} and row["episodes_per_task"] == 20
     c = next(c for c in s["comparisons"] if (c["a"], c["b"], c["budget"], c["split"]) == ("unilact", "rgb", "1", "seen"))
     assert c["diff"] > 0 and c["ci95"][0] > 0 and c["differs"]  # 80% vs 30%: told apart
+    assert c["df"] == 4  # the seed variance of the budget's 4 variants at 2 seeds, each counted once
     text = (results / "report.md").read_text()
     assert "(complete)" in text and "UniLACT (UniLARN latents) is above" in text
     assert "Coverage: intervals over training seeds" in text and "- Policy head: the cpu presets' skip route" in text

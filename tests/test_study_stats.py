@@ -86,6 +86,8 @@ def test_the_seed_variance_is_pooled_over_the_family():
     # each variant's two seeds are its mean ± 4 points: Σ (x - x̄)² = 4 · 2 · 0.04², σ² = that / 4
     half = 2.7764 * math.sqrt(4 * 2 * 0.04**2 / 4 * (1 / 2 + 1 / 2))
     assert d["diff"] == pytest.approx(0.3) and d["hi"] - d["diff"] == pytest.approx(half, rel=1e-3)
+    rebuilt = seed_difference(list(family[3]), list(family[0]), seen=True, family=[list(g) for g in family])
+    assert rebuilt["df"] == 4 and rebuilt["hi"] == d["hi"]  # the pair's lists built anew are still in the family
     alone = seed_difference(family[3], family[0], seen=True)  # the pair alone: df 2, a wider t quantile
     assert alone["df"] == 2 and alone["hi"] - alone["lo"] > d["hi"] - d["lo"]
     one = [policy({"reach-v3": 10, "push-v3": 10})]

@@ -200,3 +200,4 @@ study:
   n_boot: 10000
   boot_seed: 0
   background_eval: true
+  lanes: 1

@@ -97,6 +97,12 @@ def split_seed_means(results: list[dict], ref: dict, seen: bool | None = None, t
     return np.asarray(means, float)
 
 
+def _same_results(g: list[dict], f: list[dict]) -> bool:
+    """Whether two per-seed lists hold the same eval results (the same dicts: a caller may build a
+    variant's list anew for the pair and for its family, and counting it twice would double its df)."""
+    return g is f or (len(g) == len(f) and all(x is y for x, y in zip(g, f, strict=True)))
+
+
 def family_seed_ss(family: list[list[dict]], ref: dict, seen: bool | None = None, tasks: list[str] | None = None,
                    across: tuple[str, ...] = ()) -> tuple[float, int]:  # fmt: skip
     """(Σ_v Σ_s (x_vs - x̄_v)², Σ_v (S_v - 1)) of the per-seed split means over the variants of
@@ -141,7 +147,7 @@ def seed_difference(a: list[dict], b: list[dict], seen: bool | None = None, task
     out = {"diff": diff, "level": level, "tasks": names, "seeds_a": len(a), "seeds_b": len(b),
            "episodes_per_task": int(xa[0].shape[1])}  # fmt: skip
     family = [a, b] if family is None else list(family)
-    family += [g for g in (a, b) if not any(g is f for f in family)]
+    family += [g for g in (a, b) if not any(_same_results(g, f) for f in family)]
     ss, df = family_seed_ss(family, a[0], seen, names, across)
     if df < 1:  # no variant with two seeds: nothing to estimate a seed variance from
         d = paired_bootstrap([ta[0] for ta in xa], [tb[0] for tb in xb], n_boot=n_boot, seed=seed, level=level)
