@@ -654,9 +654,9 @@ def verdict(cfg: Config, summary: dict) -> str:
     scale = (f"{_span(seeds) if seeds else cfg.study.seeds} policy seed{'' if seeds == [1] else 's'} per side × "
              f"{cfg.study.episodes_per_task} episodes per task")  # fmt: skip
     if _one_seed_side(rows):
-        scale += ("; where both sides have one seed and no variant of the budget two, its interval covers "
-                  "evaluation noise only, not the spread "
-                  "between training seeds")  # fmt: skip
+        scale += ("; where no variant of the budget has a seed spread to pool (one seed each, or every seed at "
+                  "0% or 100%, as on tasks no policy solves), its interval covers evaluation noise only, not the "
+                  "spread between training seeds")  # fmt: skip
     lead = "" if summary["complete"] else (f"Partial results ({summary['cells_finished']} of "
                                             f"{summary['cells_expected']} cells), so provisional: ")  # fmt: skip
     if not rows:
@@ -698,8 +698,8 @@ def verdict(cfg: Config, summary: dict) -> str:
 
 
 def _one_seed_side(comparisons: list[dict]) -> bool:
-    """Whether a finished comparison fell back to the episodes: one seed on each side and no variant
-    of its budget with two, so there is no training-seed spread to estimate and its interval covers
+    """Whether a finished comparison fell back to the episodes: no variant of its budget with a seed
+    spread to pool (one seed each, or every seed at 0% or 100%), so its interval covers
     evaluation noise only (`study_stats.COVERS["episodes"]`; rows without `method` predate it)."""
     return any((r.get("method") or ("episodes" if r["seeds_a"] + r["seeds_b"] < 3 else "t")) == "episodes"
                for r in comparisons if r["diff"] is not None)  # fmt: skip
@@ -846,8 +846,8 @@ def _comparison_lines(cfg: Config, s: dict) -> list[str]:
              f"Coverage: {COVERS['t']}.", "",
              "| a − b | demos per task | seen | unseen |", "|---|---|---|---|"]  # fmt: skip
     if _one_seed_side(s["comparisons"]):
-        lines[4] = (f"Coverage: {COVERS['t']}; where both sides have finished only one seed and no variant of the budget "
-                    f"two, {COVERS['episodes']} "
+        lines[4] = (f"Coverage: {COVERS['t']}; where no variant of the budget has a seed spread to pool (one seed "
+                    f"each, or every seed at 0% or 100%), {COVERS['episodes']} "
                     f"(the paired bootstrap over episodes, {cfg.study.n_boot:,} replicates): that interval says "
                     "nothing yet about another training seed.")  # fmt: skip
     rows = {(r["a"], r["b"], r["budget"], r["split"]): r for r in s["comparisons"]}
