@@ -512,9 +512,10 @@ def comparisons(cfg: Config, found: dict) -> list[dict]:
     for a, b in _pairs(cfg):
         for budget in cfg.study.budgets:
             ra, rb = _seed_results(cfg, found, a, budget), _seed_results(cfg, found, b, budget)
+            family = _family(cfg, found, budget)
             for split in SPLITS:
                 d = seed_difference(ra, rb, seen=split == "seen", n_boot=cfg.study.n_boot, seed=cfg.study.boot_seed,
-                                    family=_family(cfg, found, budget)) if ra and rb else None  # fmt: skip
+                                    family=family) if ra and rb else None  # fmt: skip
                 if ra and rb and d is None:
                     continue  # no task of this split
                 rows.append({"a": a, "b": b, "budget": str(budget), "split": split,
@@ -536,10 +537,10 @@ def per_task(cfg: Config, found: dict) -> dict:
             ra, rb = _seed_results(cfg, found, a, budget), _seed_results(cfg, found, b, budget)
             if not ra or not rb:
                 continue
-            tasks = {}
+            tasks, family = {}, _family(cfg, found, budget)
             for t in ra[0]["tasks"]:
                 d = seed_difference(ra, rb, tasks=[t], n_boot=min(cfg.study.n_boot, 2000),
-                                    seed=cfg.study.boot_seed, family=_family(cfg, found, budget))  # fmt: skip
+                                    seed=cfg.study.boot_seed, family=family)  # fmt: skip
                 tasks[t] = {"diff": d["diff"], "ci95": [d["lo"], d["hi"]], "seen": ra[0]["tasks"][t]["seen"]}
             out.setdefault(f"{a} - {b}", {})[str(budget)] = tasks
     return out
@@ -653,7 +654,7 @@ def verdict(cfg: Config, summary: dict) -> str:
     seeds = sorted({n for r in rows for n in (r["seeds_a"], r["seeds_b"])})
     scale = (f"{_span(seeds) if seeds else cfg.study.seeds} policy seed{'' if seeds == [1] else 's'} per side × "
              f"{cfg.study.episodes_per_task} episodes per task")  # fmt: skip
-    if _one_seed_side(rows):
+    if _episodes_only(rows):
         scale += ("; where no variant of the budget has a seed spread to pool (one seed each, or every seed at "
                   "0% or 100%, as on tasks no policy solves), its interval covers evaluation noise only, not the "
                   "spread between training seeds")  # fmt: skip
@@ -697,7 +698,7 @@ def verdict(cfg: Config, summary: dict) -> str:
     return f"{lead}{who} is {', and '.join(parts)}{tail} ({scale})."
 
 
-def _one_seed_side(comparisons: list[dict]) -> bool:
+def _episodes_only(comparisons: list[dict]) -> bool:
     """Whether a finished comparison fell back to the episodes: no variant of its budget with a seed
     spread to pool (one seed each, or every seed at 0% or 100%), so its interval covers
     evaluation noise only (`study_stats.COVERS["episodes"]`; rows without `method` predate it)."""
@@ -845,7 +846,7 @@ def _comparison_lines(cfg: Config, s: dict) -> list[str]:
              "An interval that contains 0 is no difference.", "",
              f"Coverage: {COVERS['t']}.", "",
              "| a − b | demos per task | seen | unseen |", "|---|---|---|---|"]  # fmt: skip
-    if _one_seed_side(s["comparisons"]):
+    if _episodes_only(s["comparisons"]):
         lines[4] = (f"Coverage: {COVERS['t']}; where no variant of the budget has a seed spread to pool (one seed "
                     f"each, or every seed at 0% or 100%), {COVERS['episodes']} "
                     f"(the paired bootstrap over episodes, {cfg.study.n_boot:,} replicates): that interval says "
