@@ -324,6 +324,8 @@ def train(
     step = load_training_state(ckpt, model, optimizer) if ckpt.is_file() else 0
     if step:
         log.info("resuming %s at step %d", run_dir, step)
+    if step >= cfg.steps and on_save and is_main():  # finished: its policy files are the checkpoint's (a run
+        on_save(model, step)  # checkpointed before them, killed in between, had none or the previous step's)
     ddp = torch.nn.parallel.DistributedDataParallel(model, find_unused_parameters=find_unused) if world > 1 else model
     train_model = torch.compile(ddp) if cfg.compile else ddp
     metrics = MetricsLog(run_dir, step)
@@ -369,9 +371,12 @@ def train(
             metrics.write(step, {f"eval/{k}": v for k, v in values.items()})
         if step % cfg.ckpt_every == 0 or step == cfg.steps or step == stop_after:
             if is_main():
-                save_training_state(ckpt, model, optimizer, step, {"train": asdict(cfg)})
+                # the policy files first: a kill between the two leaves the checkpoint behind them, so
+                # the resumed run redoes the steps and writes them again; the other order would leave
+                # a run at its last step with the previous step's (or no) policy files
                 if on_save:
                     on_save(model, step)
+                save_training_state(ckpt, model, optimizer, step, {"train": asdict(cfg)})
             if world > 1:
                 dist.barrier()
         if step == stop_after:
