@@ -255,8 +255,6 @@ def pretrain(lam_run: str | Path, dataset: str | Path, out: str | Path, cfg: Con
     """Stage 2 into run directory `out` (resumed when it holds a checkpoint) -> out."""
     out = Path(out)
     cfg.pretrain.refuse_demo_budget("pretrain")
-    if is_main():
-        prepare_run_dir(out, cfg, ("policy", "pretrain", "data"))
     cache, label_set = labelled_cache(lam_run, dataset, progress, cfg)
     spec = LatentSpec.from_label_set(cache.label_set(label_set))
     targets = spec.resolve(cfg.policy.targets, "policy.targets")
@@ -269,6 +267,8 @@ def pretrain(lam_run: str | Path, dataset: str | Path, out: str | Path, cfg: Con
     features = policy_features(cache, model, cfg, progress)
     train_set, val_set, train_eps, val_eps, eval_idx = policy_data(cache, cfg, "pretrain", ("video", "demo"), labels,
                                                                    features)  # fmt: skip
+    if is_main():  # after every check against the LAM and the dataset: a refused run leaves no run folder behind
+        prepare_run_dir(out, cfg, ("policy", "pretrain", "data"))
     meta = {"stage": "pretrain", "lam": str(Path(lam_run).resolve()), "label_set": label_set,
             "dataset": str(Path(dataset).resolve()), "data": dataclasses.asdict(cfg.data), "resolution": cache.resolution,
             "train_episodes": train_eps, "val_episodes": val_eps, "preset": cfg.preset, "seed": cfg.pretrain.seed}  # fmt: skip
