@@ -141,7 +141,8 @@ main(["train-lam", "--dataset", sys.argv[1], "--out", sys.argv[2], "--preset", s
 
 def test_a_kill_mid_checkpoint_leaves_no_partial_file_once_resumed(dataset, tmp_path):
     """SIGKILL while the step-6 checkpoint is being written leaves `last.pt.tmp-<pid>` beside the
-    step-3 one; the resumed run deletes it before writing, and finishes from step 3."""
+    step-3 one (the step-6 LAM files are written before it); the resumed run deletes it before
+    writing, and finishes from step 3."""
     import subprocess
     import sys
 
@@ -155,7 +156,7 @@ def test_a_kill_mid_checkpoint_leaves_no_partial_file_once_resumed(dataset, tmp_
     assert killed.returncode == -9, killed.stderr[-2000:]
     left = list((run / "checkpoints").glob("last.pt.tmp-*"))
     assert len(left) == 1 and left[0].read_bytes() == b"partial"
-    assert json.loads((run / "config.json").read_text())["step"] == 3
+    assert json.loads((run / "config.json").read_text())["step"] == 6  # ahead of the checkpoint, never behind
     train_lam(dataset, run, tiny_cfg(steps=6), progress=False)
     assert json.loads((run / "config.json").read_text())["step"] == 6
     assert not list(run.rglob("*.tmp-*"))

@@ -33,7 +33,7 @@ from pathlib import Path
 
 import yaml
 
-from unilact.atomic import write_json_atomic, write_text_atomic
+from unilact.atomic import remove_stale_temporaries, write_json_atomic, write_text_atomic
 from unilact.config import Config, dump_yaml, policy_head_line, settings_dict, with_defaults
 from unilact.errors import ConfigError, DatasetError, UnilactError
 from unilact.eval.provenance import cpu_name
@@ -126,8 +126,11 @@ class Pipeline:
     @contextlib.contextmanager
     def running(self):
         """Around a run of stages: the config checked and recorded, SIGTERM raised as an exit, and
-        on the way out (interrupted too) the background stage stopped and the cores given back."""
+        on the way out (interrupted too) the background stage stopped and the cores given back. What
+        a killed run left anywhere in `out` (partial files and folders, a cache swap cut off) is
+        cleaned first; another process's, while it still runs, is left alone (`remove_stale_temporaries`)."""
         self.check_config()
+        remove_stale_temporaries(self.out)
         self.out.mkdir(parents=True, exist_ok=True)
         write_text_atomic(self.out / "config.yaml", dump_yaml(self.cfg))
         main = threading.current_thread() is threading.main_thread()  # signal handlers live there only

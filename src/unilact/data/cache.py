@@ -32,7 +32,7 @@ import numpy as np
 from PIL import Image
 from tqdm import tqdm
 
-from unilact.atomic import atomic_path, write_json_atomic
+from unilact.atomic import atomic_path, remove_stale_temporaries, write_json_atomic
 from unilact.config import DataConfig
 from unilact.data import depth as depth_norm
 from unilact.data.episode import EpisodeSource
@@ -85,6 +85,7 @@ def build_cache(dataset: str | Path, out: str | Path | None, cfg: DataConfig, pr
     src = open_dataset(dataset, **({"rgb_key": cfg.rgb_key} if cfg.rgb_key else {}),
                        **({"depth_key": cfg.depth_key} if cfg.depth_key else {}))  # fmt: skip
     out = Path(out) if out is not None else default_cache_dir(dataset)
+    recover_cache(out)
     settings = _settings(cfg, src)
     fingerprint = source_fingerprint(src.root)
     manifest = out / "manifest.json"
@@ -188,7 +189,17 @@ def _write(src: EpisodeSource, tmp: Path, settings: dict, fingerprint: str, prog
     )
 
 
+def recover_cache(out: Path) -> None:
+    """What a killed build or labelling left of the cache `out`: its swap cut off between the two
+    renames (`_swap_into_place`: no cache, the previous one as `<out>.old-<pid>`) is undone, and the
+    `<out>.tmp-<pid>/` build folders and the partial files inside the cache (labels) are deleted."""
+    remove_stale_temporaries(out.parent, recursive=False, prefix=f"{out.name}.")
+    remove_stale_temporaries(out)
+
+
 def _swap_into_place(tmp: Path, out: Path) -> None:
+    """`tmp` renamed to `out`, the cache there before moved aside and deleted; a kill between the two
+    renames leaves it as `<out>.old-<pid>`, which `recover_cache` puts back."""
     old = out.with_name(f"{out.name}.old-{os.getpid()}")
     if out.exists():
         if not (out / "manifest.json").is_file():

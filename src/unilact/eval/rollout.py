@@ -26,7 +26,7 @@ from typing import Protocol
 import numpy as np
 from tqdm import tqdm
 
-from unilact.atomic import write_json_atomic
+from unilact.atomic import atomic_path, write_json_atomic
 from unilact.data.media import encode_video
 from unilact.errors import ConfigError, UnilactError
 from unilact.eval.provenance import provenance
@@ -292,8 +292,8 @@ def evaluate(
     }  # fmt: skip
     result.update(provenance(policy))
     result["videos"] = videos
-    write_json_atomic(out / "eval.json", result)
     plot_success(result, out / "success.png")
+    write_json_atomic(out / "eval.json", result)  # last: an eval folder with eval.json is complete
     return result
 
 
@@ -378,7 +378,8 @@ def plot_success(
     if legend:
         ax.legend(handles=[Patch(color=colours[s], label="seen" if s else "unseen") for s in present], loc="upper right")
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    with atomic_path(Path(path)) as tmp:
+        fig.savefig(tmp, dpi=120, format="png")
     plt.close(fig)
     return path
 

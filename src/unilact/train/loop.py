@@ -25,7 +25,7 @@ import torch.distributed as dist
 from torch import nn
 from tqdm import tqdm
 
-from unilact.atomic import atomic_path
+from unilact.atomic import atomic_path, remove_stale_temporaries
 from unilact.config import TrainConfig
 from unilact.errors import ConfigError, UnilactError
 
@@ -172,23 +172,6 @@ def save_training_state(path: Path, model: nn.Module, optimizer, step: int, extr
         torch.save(state, tmp)
 
 
-def remove_stale_temporaries(*folders: Path) -> list[Path]:
-    """Delete the `<name>.tmp-<pid>-<thread>` files another process left in `folders` (an atomic
-    write cut off by a kill: at the paper's sizes a checkpoint's is ~1 GB); this process's own are kept."""
-
-    def writer(p: Path) -> str:  # the pid of the process that wrote it, "" when not such a file
-        pid = p.name.rpartition(".tmp-")[2].split("-")[0]
-        return pid if pid.isdigit() else ""
-
-    stale = [p for folder in folders if folder.is_dir() for p in folder.glob("*.tmp-*")
-             if p.is_file() and writer(p) not in ("", str(os.getpid()))]  # fmt: skip
-    for p in stale:
-        p.unlink(missing_ok=True)
-    if stale:
-        log.info("removed %d partial file(s) an interrupted run left: %s", len(stale), ", ".join(p.name for p in stale))
-    return stale
-
-
 def load_training_state(path: Path, model: nn.Module, optimizer) -> int:
     state = torch.load(path, map_location="cpu", weights_only=False)  # our own file, written by save_training_state
     model.load_state_dict(state["model"])
@@ -320,7 +303,7 @@ def train(
     optimizer = configure_optimizer(model, cfg, device)
     ckpt = run_dir / "checkpoints" / "last.pt"
     if is_main():  # before this run writes anything: what a kill mid-write left of an earlier one
-        remove_stale_temporaries(ckpt.parent, run_dir)
+        remove_stale_temporaries(run_dir)
     step = load_training_state(ckpt, model, optimizer) if ckpt.is_file() else 0
     if step:
         log.info("resuming %s at step %d", run_dir, step)
