@@ -19,3 +19,26 @@ def test_a_refused_pretrain_leaves_no_run_folder_and_its_corrected_rerun_runs(da
     assert not (tmp_path / "pre").exists()
     run = pretrain(lam, dataset, tmp_path / "pre", stage_cfg(text_dir, steps=1), progress=False)
     assert (run / "model.safetensors").is_file()
+
+
+def test_a_robot_without_a_gripper_fine_tunes_a_new_head_on_a_pretrained_policy(data_and_lam, text_dir, tmp_path):
+    """gripper_dim is the action head's, which fine-tuning learns anew for another robot: here
+    every dimension continuous (policy.gripper_dim=null), no BCE target and no ±1 outputs."""
+    import json
+
+    import numpy as np
+
+    from unilact.policy import Policy
+    from unilact.train.stage3 import finetune
+
+    dataset, lam = data_and_lam
+    pre = pretrain(lam, dataset, tmp_path / "pre", stage_cfg(text_dir, steps=1), progress=False)
+    cfg = stage_cfg(text_dir, steps=2, gripper_dim=None)
+    ft = finetune(dataset, tmp_path / "ft", cfg, init=pre, progress=False)
+    assert json.loads((ft / "config.json").read_text())["policy"]["gripper_dim"] is None
+    rows = [json.loads(x) for x in (ft / "metrics.jsonl").read_text().splitlines()]
+    assert not any("train/bce_gripper" in r for r in rows)
+    policy = Policy.from_pretrained(ft)
+    assert policy.model.gripper_head is None and policy.model.arm_head.out_features == 4
+    chunk = policy.act(np.zeros((32, 32, 3), np.uint8), "do thing 0")
+    assert not set(np.unique(chunk[:, 3])) <= {-1.0, 1.0}  # the last dimension is continuous

@@ -133,6 +133,17 @@ def check_held_out_unseen(val_eps: list[int], lam_run, init, dataset: str | Path
                                "it predates the one split per dataset (data.holdout, data.split_seed): retrain it")  # fmt: skip
 
 
+def new_action_head(init_meta: dict, model: UniLACT) -> bool:
+    """Whether `model` acts in another action space than the --init run (`init_meta`, its config.json):
+    another action size or chunk, or another gripper dimension (None: none, every dimension
+    continuous). Its action head is then learned in fine-tuning (`ACTION_HEAD`), so the gripper is a
+    fine-tuning setting (`FINETUNE_ONLY`)."""
+    g = init_meta["policy"].get("gripper_dim", -1)
+    init_gripper = None if g is None else g % init_meta["action_dim"]
+    return (init_meta["action_dim"], init_meta["chunk"], init_gripper) != (model.action_dim, model.chunk,
+                                                                           model.gripper_dim)  # fmt: skip
+
+
 def finetune_targets(model: UniLACT) -> list[str]:
     return model.latent.resolve(model.cfg.finetune_targets, "policy.finetune_targets") if model.latent else []
 
@@ -175,11 +186,12 @@ def finetune(dataset: str | Path, out: str | Path, cfg: Config, init: str | Path
                     targets or ([spec.primary] if spec else []))
     if init_meta is not None:
         leave_out = ()
-        if init_meta["action_dim"] != model.action_dim or init_meta["chunk"] != model.chunk:
+        if new_action_head(init_meta, model):
             leave_out = ACTION_HEAD  # another embodiment: its head is learned here, the rest comes from stage 2
-            log.info("action head left at init (%s): the --init run acts in %d dims x %d steps, this dataset in %d x %d",
-                     ", ".join(k.rstrip(".") for k in ACTION_HEAD), init_meta["action_dim"], init_meta["chunk"],
-                     model.action_dim, model.chunk)  # fmt: skip
+            log.info("action head left at init (%s): the --init run acts in %d dims x %d steps (gripper dim %s), "
+                     "this dataset in %d x %d (gripper dim %s)", ", ".join(k.rstrip(".") for k in ACTION_HEAD),
+                     init_meta["action_dim"], init_meta["chunk"], init_meta["policy"].get("gripper_dim", -1),
+                     model.action_dim, model.chunk, model.cfg.gripper_dim)  # fmt: skip
         missing = load_weights(model, init, strict=False, leave_out=leave_out)
         log.info("initialised from %s (%d tensors left at init: %s)", init, len(missing), missing[:4])
     mean, std = arm_stats(cache, train_eps, model.gripper_dim)
@@ -242,4 +254,6 @@ def mean_action_l1(model: UniLACT, dataset, idx: np.ndarray) -> float:
 
 
 # Policy settings a fine-tuning run may change on top of its --init run (the rest is the architecture).
-FINETUNE_ONLY = {"plan_source", "finetune_targets", "latent_mask_prob", "arm_weight", "gripper_weight", "latent_weight", "dropout"}
+# gripper_dim belongs to the action head, which stage 2 never trains: another one learns a new head.
+FINETUNE_ONLY = {"plan_source", "finetune_targets", "latent_mask_prob", "arm_weight", "gripper_weight", "latent_weight",
+                 "dropout", "gripper_dim"}  # fmt: skip
