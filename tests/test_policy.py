@@ -608,8 +608,9 @@ def test_episode_numbers_of_another_dataset_are_not_held_out_episodes(tmp_path):
     from unilact.errors import UnilactError
     from unilact.train.stage3 import check_held_out_unseen
 
-    (tmp_path / "oxe").mkdir()
-    (tmp_path / "calvin").mkdir()
+    for name in ("oxe", "calvin"):  # datasets are told apart by content
+        (tmp_path / name / "meta").mkdir(parents=True)
+        (tmp_path / name / "meta" / "info.json").write_text(f'{{"name": "{name}"}}')
     (tmp_path / "config.json").write_text(json.dumps({"dataset": str(tmp_path / "oxe"), "train_episodes": [0, 1, 4]}))
     check_held_out_unseen([2, 4], tmp_path, tmp_path, tmp_path / "calvin")
     with pytest.raises(UnilactError, match=r"the LAM run trained on episodes \[4\]"):

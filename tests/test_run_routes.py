@@ -42,3 +42,31 @@ def test_a_robot_without_a_gripper_fine_tunes_a_new_head_on_a_pretrained_policy(
     assert policy.model.gripper_head is None and policy.model.arm_head.out_features == 4
     chunk = policy.act(np.zeros((32, 32, 3), np.uint8), "do thing 0")
     assert not set(np.unique(chunk[:, 3])) <= {-1.0, 1.0}  # the last dimension is continuous
+
+
+def test_held_out_checks_know_a_dataset_by_its_content_wherever_it_lies(tmp_path):
+    """A copy of the dataset elsewhere, or a run that recorded no `dataset`, is the same dataset
+    (before, both counted as another one, so an older LAM trained on held-out episodes passed)."""
+    import json
+    import shutil
+
+    from unilact.data.cache import content_fingerprint
+    from unilact.errors import UnilactError
+    from unilact.train.stage3 import check_held_out_unseen
+
+    data, other = tmp_path / "data", tmp_path / "other"
+    for root, text in ((data, "mt10"), (other, "calvin")):
+        (root / "meta").mkdir(parents=True)
+        (root / "meta" / "info.json").write_text(json.dumps({"name": text}))
+        (root / "videos.mp4").write_bytes(b"frames")
+    copy = tmp_path / "mounted" / "data"
+    shutil.copytree(data, copy)  # new modification times, the same files
+    lam = tmp_path / "lam"
+    lam.mkdir()
+    for info in ({"dataset": str(data)}, {"dataset": str(tmp_path / "gone"), "dataset_fingerprint": content_fingerprint(data)},
+                 {}):  # fmt: skip
+        (lam / "config.json").write_text(json.dumps({**info, "train_episodes": [0, 1, 2, 3]}))
+        with pytest.raises(UnilactError, match=r"the LAM run trained on episodes \[2, 3\] that stage 3 holds out"):
+            check_held_out_unseen([2, 3], lam, None, copy)
+    (lam / "config.json").write_text(json.dumps({"dataset": str(other), "train_episodes": [0, 1, 2, 3]}))
+    check_held_out_unseen([2, 3], lam, None, copy)  # another dataset: its episode numbers are other episodes

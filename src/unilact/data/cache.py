@@ -53,8 +53,9 @@ def default_cache_dir(dataset: str | Path) -> Path:
     return root.with_name(root.name + ".cache")
 
 
-def source_fingerprint(root: Path) -> str:
-    """Hash of the dataset's files: metadata by content, bulk frame files by path, size and mtime."""
+def source_fingerprint(root: Path, mtimes: bool = True) -> str:
+    """Hash of the dataset's files: metadata by content, bulk frame files by path, size and mtime
+    (`mtimes=False`: path and size only, `content_fingerprint`)."""
     h = hashlib.sha256()
     for path in sorted(p for p in root.rglob("*") if p.is_file() and not (_SKIP_DIRS & set(p.parts))):
         st = path.stat()
@@ -62,9 +63,16 @@ def source_fingerprint(root: Path) -> str:
         h.update(f"{rel}\0{st.st_size}\0".encode())
         if path.suffix in _METADATA_SUFFIXES and st.st_size <= _METADATA_MAX_BYTES:
             h.update(path.read_bytes())
-        else:
+        elif mtimes:
             h.update(str(st.st_mtime_ns).encode())
     return h.hexdigest()[:20]
+
+
+def content_fingerprint(dataset: str | Path) -> str:
+    """Which dataset this is, wherever it lies: `source_fingerprint` without modification times, so a
+    copy or a move of the same files (episodes, actions, metadata by content) is the same dataset.
+    A dataset's identity for the held-out checks between runs (`stage2.same_dataset`)."""
+    return source_fingerprint(Path(dataset).resolve(), mtimes=False)
 
 
 def _settings(cfg: DataConfig, src: EpisodeSource) -> dict:

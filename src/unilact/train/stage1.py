@@ -15,7 +15,7 @@ from safetensors.torch import load_file, save_file
 
 from unilact.atomic import atomic_path, write_json_atomic
 from unilact.config import Config, DataConfig, LAMConfig
-from unilact.data.cache import FrameCache, build_cache, default_cache_dir
+from unilact.data.cache import FrameCache, build_cache, content_fingerprint, default_cache_dir
 from unilact.data.windows import PairWindows, split_episodes
 from unilact.errors import ConfigError, UnilactError
 from unilact.eval.lam_quality import latent_metrics, pair_features, write_lam_report
@@ -104,6 +104,7 @@ def train_lam(
     if len(train_set) == 0:
         raise UnilactError(f"{dataset}: no (o_t, o_t+H) pairs with H={h}; episodes are too short")
     meta = {"frame_offset": h, "fps": cache.fps, "dataset": str(Path(dataset).resolve()),
+            "dataset_fingerprint": content_fingerprint(dataset),
             "cache": str(cache.path), "data": dataclasses.asdict(cfg.data), "train_episodes": train_eps,
             "val_episodes": val_eps, "preset": cfg.preset, "seed": cfg.lam_train.seed}  # fmt: skip
     eval_idx = np.linspace(0, len(val_set) - 1, min(cfg.lam_train.eval_samples, len(val_set))).astype(int)

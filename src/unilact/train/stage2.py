@@ -15,7 +15,7 @@ from safetensors.torch import load_file, save_file
 
 from unilact.atomic import atomic_path, write_json_atomic
 from unilact.config import Config, DataConfig, PolicyConfig, require_same
-from unilact.data.cache import FrameCache, build_cache, default_cache_dir
+from unilact.data.cache import FrameCache, build_cache, content_fingerprint, default_cache_dir
 from unilact.data.windows import PolicyWindows, cap_demos, keep_tasks, split_episodes
 from unilact.errors import ConfigError, UnilactError
 from unilact.models.policy import LATENT_INPUTS, MULTI, TARGET_CODE, LatentSpec, UniLACT
@@ -179,9 +179,20 @@ def policy_features(cache: FrameCache, model: UniLACT, cfg: Config, progress: bo
                            device=setup_distributed()[2])
 
 
-def same_dataset(a: str | Path | None, b: str | Path | None) -> bool:
-    """Whether two runs' `dataset` fields name one dataset (resolved paths; runs that stored none: no)."""
-    return a is not None and b is not None and Path(a).resolve() == Path(b).resolve()
+def same_dataset(info: dict, dataset: str | Path) -> bool:
+    """Whether the run whose config.json is `info` was trained on `dataset`, by content
+    (`cache.content_fingerprint`: a copy or a move of the data is the same dataset). A run that
+    recorded no fingerprint is compared by the content of the dataset its `dataset` names; one with
+    no `dataset`, or whose dataset is gone, counts as trained on this one: its held-out checks apply."""
+    from unilact.data.cache import content_fingerprint
+
+    mine = content_fingerprint(dataset)
+    if info.get("dataset_fingerprint"):
+        return info["dataset_fingerprint"] == mine
+    theirs = Path(info["dataset"]) if info.get("dataset") else None
+    if theirs is None or not theirs.is_dir() or theirs.resolve() == Path(dataset).resolve():
+        return True
+    return content_fingerprint(theirs) == mine
 
 
 def lam_data(cfg: Config, lam_run: str | Path, dataset: str | Path) -> DataConfig | None:
@@ -198,7 +209,7 @@ def lam_data(cfg: Config, lam_run: str | Path, dataset: str | Path) -> DataConfi
         raise ConfigError(f"{lam_run}: not a trained LAM (config.json missing); run `unilact train-lam`")
     meta = json.loads(path.read_text())
     used = DataConfig(**meta["data"])
-    if same_dataset(meta.get("dataset"), dataset):
+    if same_dataset(meta, dataset):
         require_same("data", cfg.data, used, DataConfig.LAM_KEYS,
                      f"stages 2-3 read the cache and labels of the LAM run {lam_run}, made with its data settings; "
                      "use those, or train a LAM with these")  # fmt: skip
@@ -270,7 +281,8 @@ def pretrain(lam_run: str | Path, dataset: str | Path, out: str | Path, cfg: Con
     if is_main():  # after every check against the LAM and the dataset: a refused run leaves no run folder behind
         prepare_run_dir(out, cfg, ("policy", "pretrain", "data"))
     meta = {"stage": "pretrain", "lam": str(Path(lam_run).resolve()), "label_set": label_set,
-            "dataset": str(Path(dataset).resolve()), "data": dataclasses.asdict(cfg.data), "resolution": cache.resolution,
+            "dataset": str(Path(dataset).resolve()), "dataset_fingerprint": content_fingerprint(dataset),
+            "data": dataclasses.asdict(cfg.data), "resolution": cache.resolution,
             "train_episodes": train_eps, "val_episodes": val_eps, "preset": cfg.preset, "seed": cfg.pretrain.seed}  # fmt: skip
 
     def step_loss(m, batch, step):

@@ -23,7 +23,7 @@ import torch
 import torch.nn.functional as F
 
 from unilact.config import Config, PolicyConfig, require_same
-from unilact.data.cache import build_cache
+from unilact.data.cache import build_cache, content_fingerprint
 from unilact.data.windows import demos_per_task
 from unilact.errors import ConfigError, UnilactError
 from unilact.models.policy import ACTION_HEAD, TARGET_CODE, LatentSpec, UniLACT
@@ -116,8 +116,8 @@ def action_metrics(model, dataset, idx: np.ndarray, label_set: str | None, batch
 def check_held_out_unseen(val_eps: list[int], lam_run, init, dataset: str | Path | None = None) -> None:
     """Stage 3's held-out demos must be held out of the LAM's and the --init run's training too
     (one split per dataset, `data.holdout`); runs made before that split existed may not be. A run
-    trained on another dataset (`dataset` given; its config.json's `dataset`) saw none of these
-    episodes, whatever their numbers."""
+    trained on another dataset (`dataset` given; by content, `stage2.same_dataset`) saw none of
+    these episodes, whatever their numbers."""
     from unilact.train.stage2 import same_dataset
 
     for what, run in (("LAM", lam_run), ("--init", init)):
@@ -125,7 +125,7 @@ def check_held_out_unseen(val_eps: list[int], lam_run, init, dataset: str | Path
         if meta is None or not meta.is_file():
             continue
         info = json.loads(meta.read_text())
-        if dataset is not None and not same_dataset(info.get("dataset"), dataset):
+        if dataset is not None and not same_dataset(info, dataset):
             continue
         seen = sorted(set(val_eps) & set(info.get("train_episodes", [])))
         if seen:
@@ -200,6 +200,7 @@ def finetune(dataset: str | Path, out: str | Path, cfg: Config, init: str | Path
     ft_targets = finetune_targets(model)
     meta = {"stage": "finetune", "lam": str(Path(lam_run).resolve()) if lam_run else None, "label_set": label_set,
             "init": str(Path(init).resolve()) if init else None, "dataset": str(Path(dataset).resolve()),
+            "dataset_fingerprint": content_fingerprint(dataset),
             "data": dataclasses.asdict(cfg.data), "resolution": cache.resolution,
             "train_episodes": train_eps, "val_episodes": val_eps, "train_samples": len(train_set),
             "demos_per_task_cap": cfg.finetune.demos_per_task, "demos_per_task": demos_per_task(cache, train_eps),
