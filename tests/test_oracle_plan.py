@@ -71,7 +71,7 @@ def test_oracle_mode_feeds_the_labels_and_mean_action_is_the_floor(finetuned, pr
         def generate(self, rgb, texts, decode=True):
             return {"arm": torch.zeros_like(normalised(rgb)["arm"]), "gripper": normalised(rgb)["gripper"]}
 
-        def forward(self, rgb, texts, target, codes_in, with_actions):
+        def forward(self, rgb, texts, target, codes_in, with_actions, plan_source=None):
             own = torch.stack([truth[r.numpy().tobytes()]["targets"][code] for r in rgb]).clamp(min=0)
             out = normalised(rgb)
             if not torch.equal(codes_in, own):
@@ -83,3 +83,49 @@ def test_oracle_mode_feeds_the_labels_and_mean_action_is_the_floor(finetuned, pr
     assert r["generated"]["l1_arm"] == pytest.approx(r["blocked"]["l1_arm"])
     assert r["generated"]["l1_arm"] == pytest.approx(r["mean_action"]["l1_arm"], rel=1e-5)  # zeros = the mean
     assert r["generated"]["l1_arm"] > 0.01 and r["oracle"]["gripper_acc"] == 1.0
+
+
+def test_the_oracle_feeds_the_lams_labels_to_a_policy_that_reads_its_own_predictions(pretrained, text_dir,
+                                                                                     tmp_path):  # noqa: F811
+    """plan_source=predicted trains the skip route on the GPT's argmax codes; the oracle plan still
+    feeds it the LAM's labels (before, it fed the argmax: no oracle at all)."""
+    import copy
+    import dataclasses
+
+    from unilact.data.windows import PolicyWindows
+    from unilact.train.stage2 import load_policy
+
+    _, lam, dataset = pretrained
+    cfg = stage_cfg(text_dir, steps=3, holdout=0.25, action_skip=True, action_context="codes", plan_source="predicted")
+    run = finetune(dataset, tmp_path / "ft", cfg, lam_run=lam, progress=False)
+    model, meta = load_policy(run)
+    cache, label_set = ensure_labels(lam, dataset, progress=False)
+    windows = PolicyWindows(cache, meta["chunk"], labels=[f"{label_set}/z_{c}" for c in model.latent.sizes])
+    reads_labels = copy.deepcopy(model)
+    reads_labels.cfg = dataclasses.replace(model.cfg, plan_source="labels")
+    got, want = (route_errors(m, windows, label_set, max_windows=24) for m in (model, reads_labels))
+    assert got["oracle"] == want["oracle"] and got["generated"] == want["generated"]
+
+
+def test_unseen_episodes_are_the_fine_tuning_datasets_own_held_out_ones(finetuned, tmp_path):
+    """Not the --init run's val_episodes, which index another dataset when stage 2 ran on one."""
+    import json
+    import shutil
+
+    from unilact.config import DataConfig
+    from unilact.data.cache import FrameCache, default_cache_dir
+    from unilact.data.windows import split_episodes
+    from unilact.eval.latent_transfer import task_split
+
+    run, run2 = finetuned
+    init, ft = tmp_path / "pre", tmp_path / "ft"
+    shutil.copytree(run2, init)
+    shutil.copytree(run, ft)
+    meta2 = json.loads((init / "config.json").read_text())
+    (init / "config.json").write_text(json.dumps({**meta2, "val_episodes": [0]}))  # another dataset's numbers
+    meta = json.loads((ft / "config.json").read_text())
+    (ft / "config.json").write_text(json.dumps({**meta, "init": str(init)}))
+    cache = FrameCache(default_cache_dir(meta["dataset"]))
+    data = DataConfig(**meta["data"])
+    unseen = task_split(cache.episodes, split_episodes(cache, data.holdout, seed=data.split_seed)[1])["unseen"]
+    assert unseen and oracle_plan(ft)["unseen"]["episodes"] == len(unseen)

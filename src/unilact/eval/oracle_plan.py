@@ -59,7 +59,8 @@ def route_errors(model, windows, label_set: str, max_windows: int = 512, batch_s
         mean = {"arm": m.arm_mean.new_zeros(*mask.shape, m.arm_mean.numel()),  # normalised 0 = the mean arm action
                 "gripper": m.arm_mean.new_zeros(mask.shape)}  # (its gripper accuracy is not reported)
         outs = {"generated": m.generate(rgb, texts, decode=True),
-                "oracle": m(rgb, texts, target, batch["targets"][code_in].clamp(min=0), True),
+                # the LAM's labels on the skip route too, whichever codes it was trained to read there
+                "oracle": m(rgb, texts, target, batch["targets"][code_in].clamp(min=0), True, plan_source="labels"),
                 "blocked": m.generate(rgb, texts, decode=False),
                 "mean_action": mean}  # fmt: skip
         for mode, out in outs.items():
@@ -79,20 +80,27 @@ def route_errors(model, windows, label_set: str, max_windows: int = 512, batch_s
 def oracle_plan(finetune_run: str | Path, max_windows: int = 512, batch_size: int = 64,
                 progress: bool = False) -> dict:  # fmt: skip
     """The diagnostic of one fine-tuned latent policy -> {"seen": {...}, "unseen": {...}, ...}: seen
-    = its held-out demos, unseen = the held-out video-only-task episodes of its --init (stage-2) run
-    (None where a group has no held-out episodes)."""
+    = its held-out demos, unseen = the held-out episodes of the video-only tasks in the split of its
+    fine-tuning dataset (`data.holdout`, `data.split_seed` of its run; the --init run may have
+    pretrained on another dataset), None where a group has no held-out episodes."""
+    from unilact.config import DataConfig
+    from unilact.data.cache import FrameCache, default_cache_dir
+    from unilact.data.windows import split_episodes
     from unilact.train.stage1 import ensure_labels
-    from unilact.train.stage2 import load_policy, read_policy_meta
+    from unilact.train.stage2 import load_policy
 
     model, meta = load_policy(finetune_run)
     if meta.get("stage") != "finetune" or model.latent is None or not meta.get("lam"):
         raise UnilactError(f"{finetune_run}: not a fine-tuned latent policy (`unilact finetune` with a LAM)")
-    cache, label_set = ensure_labels(meta["lam"], meta["dataset"], progress=progress)
+    cache_dir, label_set = default_cache_dir(meta["dataset"]), meta.get("label_set")
+    cache = FrameCache(cache_dir) if cache_dir.is_dir() else None
+    if cache is None or label_set is None or cache.label_set(label_set) is None:  # the labels fine-tuning read
+        cache, label_set = ensure_labels(meta["lam"], meta["dataset"], progress=progress)
     names = [f"{label_set}/z_{c}" for c in model.latent.sizes]
-    unseen: list[int] = []
-    if meta.get("init"):
-        unseen = task_split(cache.episodes, list(read_policy_meta(meta["init"])["val_episodes"]))["unseen"]
-    groups = {"seen": task_split(cache.episodes, list(meta["val_episodes"]))["seen"], "unseen": unseen}
+    data = DataConfig(**meta["data"])
+    _, held_out = split_episodes(cache, data.holdout, seed=data.split_seed)
+    groups = {"seen": task_split(cache.episodes, list(meta["val_episodes"]))["seen"],
+              "unseen": task_split(cache.episodes, held_out)["unseen"]}  # fmt: skip
     groups = {g: [i for i in ids if cache.episodes[i]["has_actions"]] for g, ids in groups.items()}
     out = {"run": str(Path(finetune_run)), "target": model.latent.primary, "label_set": label_set}
     return {**out, **per_group(cache, meta["chunk"], groups, names,

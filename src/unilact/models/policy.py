@@ -229,7 +229,8 @@ class UniLACT(nn.Module):
     # ---- training forward
 
     def forward(self, rgb, texts, target: str | None, codes_in: torch.Tensor | None, with_actions: bool,
-                block_latents: torch.Tensor | None = None, feats: torch.Tensor | None = None) -> dict:  # fmt: skip
+                block_latents: torch.Tensor | None = None, feats: torch.Tensor | None = None,
+                plan_source: str | None = None) -> dict:  # fmt: skip
         """One pass over a batch.
 
         target: the target modality to score (its head; BOS from `start_token`), or MULTI (every
@@ -237,9 +238,13 @@ class UniLACT(nn.Module):
         codes_in: (B, N) input codes (teacher forcing); with actions all N are fed, else N - 1.
         block_latents: (B,) bool, action queries of these samples cannot see the latent segment.
         feats: precomputed frozen-encoder features of rgb (see `prefix`).
+        plan_source: the codes the skip route reads with action_context=codes, instead of
+            policy.plan_source: `labels` feeds codes_in whatever the policy trained on (the
+            oracle-plan diagnostic).
         -> logits {target: (B, N, K)}, arm (B, k, n_arm) normalised, gripper (B, k) logits."""
         x, valid, xy = self.prefix(rgb, texts, feats)
         b, n_prefix = x.shape[:2]
+        plan_source = plan_source or self.cfg.plan_source
         if target is None and with_actions and self.queries_alone:
             return self.action_out(self.queries_only(b), self.skip(x, valid, xy))
         parts, n_lat, plan = [x], 0, None
@@ -247,7 +252,7 @@ class UniLACT(nn.Module):
             n = self.latent.queries
             fed = codes_in if with_actions else codes_in[:, : n - 1]
             code = self.input_code(self.targets[0] if target == MULTI else target)
-            if with_actions and self.plan_codes and self.cfg.plan_source == "labels":
+            if with_actions and self.plan_codes and plan_source == "labels":
                 plan = self.plan(codes_in, code, block_latents)
             lat = self.latent_tokens(self.start_token(target), fed, code)
             parts.append(lat)
@@ -278,7 +283,7 @@ class UniLACT(nn.Module):
             heads = self.targets if target == MULTI else [target]
             out["logits"] = {m: self.heads[m](slots) for m in heads}
         if with_actions:
-            if self.plan_codes and target is not None and self.cfg.plan_source == "predicted":
+            if self.plan_codes and target is not None and plan_source == "predicted":
                 # the codes the GPT itself predicts at each slot (teacher-forced), as at inference
                 m = self.targets[0] if target == MULTI else target
                 plan = self.plan(out["logits"][m].argmax(-1), code, block_latents)
