@@ -85,8 +85,7 @@ def test_oracle_mode_feeds_the_labels_and_mean_action_is_the_floor(finetuned, pr
     assert r["generated"]["l1_arm"] > 0.01 and r["oracle"]["gripper_acc"] == 1.0
 
 
-def test_the_oracle_feeds_the_lams_labels_to_a_policy_that_reads_its_own_predictions(pretrained, text_dir,
-                                                                                     tmp_path):  # noqa: F811
+def test_the_oracle_feeds_the_lams_labels_to_a_policy_reading_its_predictions(pretrained, text_dir, tmp_path):  # noqa: F811
     """plan_source=predicted trains the skip route on the GPT's argmax codes; the oracle plan still
     feeds it the LAM's labels (before, it fed the argmax: no oracle at all)."""
     import copy
