@@ -1,5 +1,6 @@
 """Statistics of the multi-seed study on synthetic eval.json results (deterministic seeds)."""
 
+import json
 import math
 
 import numpy as np
@@ -16,6 +17,7 @@ from unilact.eval.study_stats import (
     seed_interval,
     seeds_needed,
     t_quantile,
+    welch_se_df,
 )
 
 SEEN = {"reach-v3", "push-v3"}
@@ -41,9 +43,9 @@ def test_a_known_difference_is_recovered():
     d = seed_difference(a, b, seen=True)
     assert d["diff"] == pytest.approx(0.2) and 0 < d["lo"] < 0.2 < d["hi"] and d["differs"]
     assert d["tasks"] == ["reach-v3", "push-v3"] and d["seeds_a"] == 3 and d["episodes_per_task"] == 50
-    assert (d["method"], d["df"]) == ("t", 4) and "training seeds" in d["covers"]
-    # the seeds' seen means are 0.6, 0.6, 0.6 and 0.41, 0.40, 0.39: pooled sd 0.01 / sqrt(2), t(0.975, 4)
-    half = 2.7764 * math.sqrt((0.01**2 * 2) / 4 * (2 / 3))
+    assert (d["method"], d["df"], d["pooled"]) == ("t", 2.0, False) and "training seeds" in d["covers"]
+    # the seeds' seen means are 0.6, 0.6, 0.6 and 0.41, 0.40, 0.39: Welch, a's variance 0, b's sd 0.01, t(0.975, 2)
+    half = 4.3027 * 0.01 / math.sqrt(3)
     assert d["hi"] - d["diff"] == pytest.approx(half, rel=1e-3)
     unseen = seed_difference(a, b, seen=False)
     assert unseen["diff"] == unseen["lo"] == unseen["hi"] == 0.0 and not unseen["differs"]
@@ -73,30 +75,76 @@ def test_one_seed_a_side_falls_back_to_the_episodes_and_says_so():
     assert d["method"] == "episodes" and d["df"] is None and d["covers"] == COVERS["episodes"]
     assert "training-seed variance not included" in d["covers"] and d["diff"] == pytest.approx(0.2) and d["differs"]
     two = seed_difference(a, [*b, policy({"reach-v3": 22, "push-v3": 18})], seen=True)
-    assert two["method"] == "t" and two["df"] == 1  # one seed against two: the seed variance of the two
+    assert two["method"] == "t" and two["df"] == 1 and two["pooled"]  # one seed against two: the variance of the two
     wide = seed_difference(a, [policy({"reach-v3": 0, "push-v3": 0}), policy({"reach-v3": 50, "push-v3": 50})], seen=True)
     assert (wide["lo"], wide["hi"]) == (-1.0, 1.0) and not wide["differs"]  # t(0.975, 1) = 12.7: cut to the range
 
 
-def test_the_seed_variance_is_pooled_over_the_family():
-    """Four variants at two seeds: df = 4 for every pair, σ from all four, 1/S_a + 1/S_b of the pair."""
+def test_a_side_without_a_spread_of_its_own_takes_the_familys_pooled_variance():
+    """Four variants at two seeds: a pair with a spread on both sides is Welch on its own seeds (df 2,
+    whatever the family); a side with one seed takes σ pooled over the family (df 4), 1/S_a + 1/S_b."""
     family = [[policy({"reach-v3": m + k, "push-v3": m + k}) for k in (-2, 2)] for m in (20, 25, 30, 35)]
     d = seed_difference(family[3], family[0], seen=True, family=family)
-    assert (d["method"], d["df"]) == ("t", 4) and "pooled over every variant" in d["covers"]
-    # each variant's two seeds are its mean ± 4 points: Σ (x - x̄)² = 4 · 2 · 0.04², σ² = that / 4
-    half = 2.7764 * math.sqrt(4 * 2 * 0.04**2 / 4 * (1 / 2 + 1 / 2))
-    assert d["diff"] == pytest.approx(0.3) and d["hi"] - d["diff"] == pytest.approx(half, rel=1e-3)
-    rebuilt = seed_difference(list(family[3]), list(family[0]), seen=True, family=[list(g) for g in family])
-    assert rebuilt["df"] == 4 and rebuilt["hi"] == d["hi"]  # the pair's lists built anew are still in the family
-    alone = seed_difference(family[3], family[0], seen=True)  # the pair alone: df 2, a wider t quantile
-    assert alone["df"] == 2 and alone["hi"] - alone["lo"] > d["hi"] - d["lo"]
+    assert (d["method"], d["df"], d["pooled"]) == ("t", 2.0, False) and d["covers"] == COVERS["t"]
+    assert d == seed_difference(family[3], family[0], seen=True)  # the family is not used
     one = [policy({"reach-v3": 10, "push-v3": 10})]
     two_one = seed_difference(family[1], one, seen=True, family=[*family, one])
-    assert (two_one["method"], two_one["df"]) == ("t", 4)  # a lone seed adds no df, the pair takes the family's
+    assert (two_one["method"], two_one["df"], two_one["pooled"]) == ("t", 4, True)  # a lone seed adds no df
+    assert two_one["covers"] == COVERS["pooled"] and "assumed equal" in two_one["covers"]
+    # each variant's two seeds are its mean ± 4 points: Σ (x - x̄)² = 4 · 2 · 0.04², σ² = that / 4
+    half = 2.7764 * math.sqrt(4 * 2 * 0.04**2 / 4 * (1 / 2 + 1 / 1))
+    assert two_one["diff"] == pytest.approx(0.3) and two_one["hi"] - two_one["diff"] == pytest.approx(half, rel=1e-3)
     lone = [policy({"reach-v3": 12, "push-v3": 12})]
     both = seed_difference(lone, one, seen=True, family=[*family, one, lone])
-    assert (both["method"], both["df"]) == ("t", 4) and both["covers"] == COVERS["t"]  # one seed each, σ of the family
+    assert (both["method"], both["df"]) == ("t", 4) and both["pooled"]  # one seed each, σ of the family
     assert both["hi"] - both["diff"] == pytest.approx(2.7764 * math.sqrt(4 * 2 * 0.04**2 / 4 * 2), rel=1e-3)
+
+
+def test_the_pairs_own_lists_are_found_in_the_family_by_value():
+    """a and b loaded again (other dicts, the same results) are not added to the family a second time."""
+    family = [[policy({"reach-v3": m + k, "push-v3": m + k}) for k in (-2, 2)] for m in (20, 25)]
+    one = [policy({"reach-v3": 10, "push-v3": 10})]
+    reloaded = json.loads(json.dumps([*family, one]))
+    d = seed_difference(reloaded[0], reloaded[2], seen=True, family=[*family, one])
+    assert d["df"] == 2 and d["pooled"]  # two variants of two seeds, each counted once (by identity: df 3)
+
+
+def test_each_pair_keeps_its_own_seed_variance():
+    """One variant's seeds 30 points apart, two steady ones: the steady pair's interval is its own
+    (a few points), not the spread-out one's; the spread-out pair's is Welch's at df ≈ 1. Pooled over
+    the three (df 3), both would read ±27 points."""
+    spread = [policy({"reach-v3": k, "push-v3": k}, n=200) for k in (120, 180)]  # 60, 90%
+    steady = [policy({"reach-v3": k, "push-v3": k}, n=200) for k in (160, 161)]  # 80.0, 80.5%
+    level = [policy({"reach-v3": k, "push-v3": k}, n=200) for k in (159, 160)]  # 79.5, 80.0%
+    family = [spread, steady, level]
+    calm = seed_difference(steady, level, seen=True, family=family)
+    se, df = welch_se_df(np.array([0.8, 0.805]), np.array([0.795, 0.8]))
+    assert calm["df"] == pytest.approx(df) and df == pytest.approx(2.0) and not calm["pooled"]
+    assert calm["hi"] - calm["diff"] == pytest.approx(t_quantile(0.975, df) * se) and calm["hi"] - calm["lo"] < 0.05
+    wide = seed_difference(spread, steady, seen=True, family=family)
+    se, df = welch_se_df(np.array([0.6, 0.9]), np.array([0.8, 0.805]))
+    assert wide["df"] == pytest.approx(df) and 1.0 <= df < 1.01 and not wide["pooled"]
+    assert wide["lo"] == pytest.approx(max(-1.0, wide["diff"] - t_quantile(0.975, df) * se))
+
+
+def unequal_results(rng, reps: int, seeds: int, sigmas: tuple[float, ...], episodes: int = 400):
+    """`reps` studies of variants with the same true seen mean (50%) and per-seed spread `sigmas` (std of
+    a seed's mean): each seed solves the first k of each task's layouts, k from N(50%, σ), so the seeds'
+    means are 0.5 + N(0, σ²) to 1/episodes."""
+    k = np.clip(np.rint(episodes * (0.5 + rng.normal(0, 1, (reps, len(sigmas), seeds)) * np.asarray(sigmas)[:, None])),
+                0, episodes).astype(int)  # fmt: skip
+    return [[[policy({"reach-v3": int(x), "push-v3": int(x)}, n=episodes) for x in v] for v in study] for study in k]
+
+
+def test_intervals_cover_when_one_variant_spreads_more_than_the_others():
+    """σ 10, 1 and 1 points at two seeds, the truth a - b = 0: Welch's 95% interval contains it about
+    94% of the time for the spread-out pair (experiments/study-intervals), where the pooled interval
+    of the three (df 3) did in about 80%, and 98% for the steady pair, where pooled was over 99%."""
+    studies = unequal_results(np.random.default_rng(7), reps=300, seeds=2, sigmas=(0.10, 0.01, 0.01))
+    covered = {pair: np.mean([not seed_difference(f[pair[0]], f[pair[1]], seen=True, family=f)["differs"]
+                              for f in studies]) for pair in ((0, 1), (1, 2))}  # fmt: skip
+    assert 0.91 <= covered[(0, 1)] <= 0.98, covered
+    assert 0.92 <= covered[(1, 2)] <= 0.99, covered
 
 
 def test_a_variant_at_a_floor_adds_nothing_to_the_pooled_variance():
@@ -135,25 +183,26 @@ def null_results(rng, reps: int, seeds: int, tasks: int = 7, episodes: int = 50,
 
 
 @pytest.mark.parametrize("seeds", [2, 3])
-def test_false_positive_rate_at_two_and_three_seeds_is_nominal(seeds):
+def test_false_positive_rate_at_two_and_three_seeds_is_at_most_nominal(seeds):
     """Two variants of one distribution, with a seed-to-seed spread of ~8 points (like 73.4 / 85.4%
-    at two seeds of one protocol): at α = 0.05 about 5% of comparisons may call a difference. A
-    bootstrap that resamples 2-3 seeds called one in ~19% / ~11% of them."""
+    at two seeds of one protocol): at α = 0.05 at most about 5% of comparisons may call a difference
+    (Welch with equal variances is conservative at two seeds: about 2%, experiments/study-intervals).
+    A bootstrap that resamples 2-3 seeds called one in ~19% / ~11% of them."""
     studies, spread = null_results(np.random.default_rng(seeds), reps=500, seeds=seeds)
     assert 0.06 < spread < 0.10
     calls = [seed_difference(a, b, seen=True)["differs"] for a, b in studies]
-    assert 0.02 <= np.mean(calls) <= 0.08, np.mean(calls)
+    assert 0.005 <= np.mean(calls) <= 0.08, np.mean(calls)
 
 
 @pytest.mark.parametrize("seeds", [2, 3])
-def test_false_positive_rate_with_the_variance_pooled_over_a_family_is_nominal(seeds):
-    """Four variants of one distribution (8-point seed spread), every pair's σ pooled over all four
-    (df 4 at two seeds, 8 at three): each pair calls a difference in about 5% of studies."""
+def test_false_positive_rate_in_a_family_is_at_most_nominal(seeds):
+    """Four variants of one distribution (8-point seed spread), every pair on its own seeds: each
+    pair calls a difference in at most about 5% of studies."""
     studies, spread = null_results(np.random.default_rng(10 + seeds), reps=200, seeds=seeds, variants=4)
     assert 0.06 < spread < 0.10
     calls = [seed_difference(f[a], f[b], seen=True, family=f)["differs"] for f in studies
              for a, b in ((0, 1), (0, 2), (0, 3), (1, 2), (1, 3), (2, 3))]  # fmt: skip
-    assert 0.02 <= np.mean(calls) <= 0.08, np.mean(calls)
+    assert 0.005 <= np.mean(calls) <= 0.08, np.mean(calls)
 
 
 def test_results_on_other_layouts_are_refused():
@@ -173,6 +222,8 @@ def test_pooled_sigma_and_detectable_difference():
     for seeds, ratio in ((2, 2.018), (3, 1.342), (5, 1.143)):  # Student's noncentral t, df = 2 (S - 1)
         assert detectable_difference(0.03, seeds) == pytest.approx(ratio * z * 0.03 * math.sqrt(2 / seeds), rel=1e-3)
     assert detectable_difference(0.03, 1) is None
+    # unequal σ: the Welch df of two seeds a side falls towards 1, and the figure grows far past the equal case's
+    assert detectable_difference(0.1475, 2, sigma_b=0.004) > 2.5 * detectable_difference(0.1475 / math.sqrt(2), 2)
     for sigma in (0.03, 0.06):  # the fewest seeds whose detectable difference reaches 10 points
         n = seeds_needed(sigma, 0.10)
         assert detectable_difference(sigma, n) <= 0.10 < (detectable_difference(sigma, n - 1) if n > 2 else 1)
@@ -180,3 +231,15 @@ def test_pooled_sigma_and_detectable_difference():
     # 7 seen tasks at p = 0.5, 50 episodes: the difference of two means has SE 0.038
     seven = result({f"t{i}": list(np.arange(50) < 25) for i in range(7)}, {f"t{i}" for i in range(7)})
     assert evaluation_std(seven) * math.sqrt(2) == pytest.approx(math.sqrt(2 * 0.25 / (7 * 50)))
+
+
+def test_the_detectable_difference_is_at_the_intervals_own_df_and_se():
+    """mdd = δ(df) · se of the interval itself: Welch's df and standard error, so the figure and the
+    interval cannot read two σ or two df; with equal σ and seeds, `detectable_difference` agrees."""
+    a = [policy({"reach-v3": k, "push-v3": k}) for k in (20, 24)]
+    b = [policy({"reach-v3": k, "push-v3": k}) for k in (30, 34)]
+    d = seed_difference(a, b, seen=True, family=[a, b, [policy({"reach-v3": 0, "push-v3": 50})] * 2])
+    assert d["df"] == pytest.approx(2.0) and d["sigma_a"] == pytest.approx(d["sigma_b"]) == pytest.approx(0.08 / math.sqrt(2))
+    assert d["mdd"] == pytest.approx(detectable_difference(d["sigma_a"], 2), rel=1e-6)
+    assert d["mdd"] == pytest.approx(5.6535 * d["se"], rel=1e-4)  # δ at df 2
+    assert seeds_needed(d["sigma_a"], 0.10, sigma_b=d["sigma_b"]) == seeds_needed(d["sigma_a"], 0.10)

@@ -1,7 +1,7 @@
 """Statistics of a multi-seed study (`unilact study`, docs/study.md): seeds are the unit of replication.
 
     seed_interval([0.41, 0.47, 0.44])        # mean over seeds, Student-t 95% interval
-    seed_difference(unilact, rgb, True, family=[none, unilact, rgb])   # a - b, seen tasks; σ of all three
+    seed_difference(unilact, rgb, True, family=[none, unilact, rgb])   # a - b, seen tasks, Welch over seeds
     detectable_difference(sigma=0.03, seeds=3)   # the smallest a - b found 80% of the time at alpha 0.05
 
 A variant's success on a split is the mean over its seeds of the mean over tasks of the per-task
@@ -9,20 +9,27 @@ success rate. Every policy of a study runs the same layout seeds (episode j of a
 for all of them; results on other layouts are refused, `paired.aligned_outcomes`), so the layouts'
 own difficulty is the same in every seed's mean and cancels in a difference. What remains to vary
 between two variants' means is each seed's term: its training seed and its own evaluation noise
-over those episodes. The interval of a - b is therefore Student's t on the per-seed means, the
-pooled-MSE t of a one-way layout: the seed variance is pooled over every variant of the comparison
-family (all variants of one `unilact compare` call, or of one study budget) that has two seeds or
-more, Σ_v Σ_s (x_vs - x̄_v)² over df = Σ_v (S_v - 1), and the pair's standard error is that σ ·
-sqrt(1/S_a + 1/S_b). This assumes the seed-to-seed variance is the same in every variant of the
-family (they differ in one setting of one recipe); a variant at 0% (or 100%) on every seed, a
-floor such as the unseen tasks nothing solves, says nothing about that variance and is left out. A seed's evaluation noise is inside its term,
-and the t quantile at df carries the uncertainty of the seed variance itself, which resampling two
-or three seeds cannot (a bootstrap over 2-3 seeds underestimates their variance by (S - 1) / S and
-put 19% / 11% of null comparisons outside their intervals; tests/test_study_stats.py simulates it).
-A pair with one seed on each side uses the family's σ too whenever the family has df >= 1, so its
-interval covers training-seed variance; only when no variant of the family has two seeds is there
-no seed variance to estimate: then the interval is the paired bootstrap over episodes
-(`paired.paired_bootstrap`), which covers evaluation noise only, and the result says so (`covers`).
+over those episodes. The interval of a - b is therefore a t interval on the per-seed means, and
+each side keeps its own seed variance: Welch's standard error sqrt(s_a²/S_a + s_b²/S_b) with the
+Welch–Satterthwaite degrees of freedom (s_a²/S_a + s_b²/S_b)² / Σ (s²/S)² / (S - 1). Variants of
+one recipe need not spread alike over seeds (at all demos of the strong-budget study one variant's
+seeds were 14.75 points apart, the others' 0.40 and 0.20): a variance pooled over them gave the
+spread-out pair ±27 points where its own seeds support ±130, and the steady pair ±27 where its own
+support ±2. experiments/study-intervals simulates both at 2, 3 and 5 seeds: Welch covers a 95%
+interval 93.9-97.9% of the time with equal or unequal variances, the pooled interval 76.9-85.7% for a
+spread-out variant against a steady one (and 99.5-100.0% for two steady ones). The t quantile at that df carries the uncertainty of the seed variance itself, which
+resampling two or three seeds cannot (a bootstrap over 2-3 seeds underestimates their variance by
+(S - 1) / S and put 19% / 11% of null comparisons outside their intervals; tests/test_study_stats.py
+simulates it).
+
+A side with one seed, or with every seed at 0% (or 100%: a floor such as the unseen tasks nothing
+solves, which says nothing about the seed variance), has no variance of its own: then the pair
+takes the seed variance pooled over every variant of its comparison family with a spread (all
+variants of one `unilact compare` call, or of one study budget), Σ_v Σ_s (x_vs - x̄_v)² over df =
+Σ_v (S_v - 1), and the standard error σ · sqrt(1/S_a + 1/S_b): equal seed variance assumed, and the
+result says so (`pooled`). Only when no variant of the family has a spread is there no seed
+variance to estimate: then the interval is the paired bootstrap over episodes
+(`paired.paired_bootstrap`), which covers evaluation noise only (`covers`).
 """
 
 from __future__ import annotations
@@ -37,8 +44,8 @@ from unilact.eval.paired import aligned_outcomes, paired_bootstrap
 
 
 @functools.lru_cache(maxsize=256)
-def t_quantile(p: float, df: int) -> float:
-    """Quantile `p` of Student's t with `df` degrees of freedom (scipy.stats.t)."""
+def t_quantile(p: float, df: float) -> float:
+    """Quantile `p` of Student's t with `df` degrees of freedom, fractional for Welch (scipy.stats.t)."""
     from scipy.stats import t
 
     if df < 1 or not 0 < p < 1:
@@ -98,9 +105,10 @@ def split_seed_means(results: list[dict], ref: dict, seen: bool | None = None, t
 
 
 def _same_results(g: list[dict], f: list[dict]) -> bool:
-    """Whether two per-seed lists hold the same eval results (the same dicts: a caller may build a
-    variant's list anew for the pair and for its family, and counting it twice would double its df)."""
-    return g is f or (len(g) == len(f) and all(x is y for x, y in zip(g, f, strict=True)))
+    """Whether two per-seed lists hold the same eval results, compared by value: a caller may build
+    a variant's list anew for the pair and for its family, or load it again from disk, and counting
+    it twice would double its df."""
+    return g is f or g == f
 
 
 def family_seed_ss(family: list[list[dict]], ref: dict, seen: bool | None = None, tasks: list[str] | None = None,
@@ -121,49 +129,84 @@ def family_seed_ss(family: list[list[dict]], ref: dict, seen: bool | None = None
     return ss, df
 
 
+def _has_spread(x: np.ndarray) -> bool:
+    """Whether per-seed means can estimate a seed variance: two seeds or more, not all at 0% (a
+    floor) nor all at 100% (a ceiling)."""
+    return len(x) >= 2 and not (x.max() == 0.0 or x.min() == 1.0)
+
+
+def welch_se_df(x: np.ndarray, y: np.ndarray) -> tuple[float, float]:
+    """(Welch's standard error of mean(x) - mean(y), its Welch–Satterthwaite degrees of freedom):
+    sqrt(v_x + v_y) with v = s² / n, and (v_x + v_y)² / (v_x² / (n_x - 1) + v_y² / (n_y - 1)),
+    which lies between min(n - 1) and n_x + n_y - 2. Both sides need two values or more."""
+    terms = [(float(np.var(z, ddof=1)) / len(z), len(z) - 1) for z in (np.asarray(x, float), np.asarray(y, float))]
+    se2 = terms[0][0] + terms[1][0]
+    if se2 == 0.0:  # no spread on either side: the df of a zero variance, n_x + n_y - 2
+        return 0.0, float(terms[0][1] + terms[1][1])
+    return math.sqrt(se2), se2**2 / sum(v**2 / df for v, df in terms)
+
+
 def seed_difference(a: list[dict], b: list[dict], seen: bool | None = None, tasks: list[str] | None = None,
                     level: float = 0.95, n_boot: int = 10_000, seed: int = 0,
                     across: tuple[str, ...] = (), family: list[list[dict]] | None = None) -> dict | None:  # fmt: skip
     """Variant a - variant b on the seen / unseen / all tasks (or `tasks` only), each a list of
-    eval.json results (one per policy seed), with a Student-t interval over the per-seed means.
+    eval.json results (one per policy seed), with a t interval over the per-seed means.
 
-    `family`: every variant of the comparison (each a list of per-seed results, a and b among them;
-    they are added if missing), whose within-variant seed variance is pooled; default [a, b].
-    Returns {"diff", "lo", "hi", "level", "method", "df", "covers", "tasks", "seeds_a", "seeds_b",
-    "episodes_per_task", "differs"} (`differs`: the interval excludes 0), or None when there is no
-    such task. diff = mean over tasks of (a's mean over seeds - b's) of the per-task success rate.
-    method `t`: diff ± t(df) · σ · sqrt(1/S_a + 1/S_b), σ² = the family's pooled within-variant
-    variance of the seeds' split means, df = Σ_v (S_v - 1) over its variants with two seeds or more
-    (equal seed variance across the family assumed), cut at -1 and +1 (the range of a difference of
-    rates; few degrees of freedom can give a wider one). When the family has no variant with two
-    seeds (so a and b have one each), `episodes`: the paired bootstrap over episodes (`n_boot`
-    replicates from `seed`), which leaves training-seed variance out (`covers` says what the
-    interval covers). `across`: evaluation settings the results may differ in
-    (`paired.check_same_settings`)."""
+    Returns {"diff", "lo", "hi", "level", "method", "df", "se", "pooled", "mdd", "sigma_a", "sigma_b",
+    "covers", "tasks", "seeds_a", "seeds_b", "episodes_per_task", "differs"} (`differs`: the
+    interval excludes 0), or None when there is no such task. diff = mean over tasks of (a's mean
+    over seeds - b's) of the per-task success rate. method `t`: diff ± t(df) · se, cut at -1 and +1
+    (the range of a difference of rates; few degrees of freedom can give a wider one). When both
+    sides have a seed spread of their own (`_has_spread`), se and df are Welch's (`welch_se_df`):
+    each side's own seed variance. Otherwise (`pooled`) se = σ · sqrt(1/S_a + 1/S_b), σ² the
+    within-variant variance pooled over the variants of `family` with a spread (every variant of the
+    comparison, each a list of per-seed results; a and b are added unless there, compared by value;
+    default [a, b]), df = Σ_v (S_v - 1) over them: equal seed variance assumed. When no variant of
+    the family has a spread, `episodes`: the paired bootstrap over episodes (`n_boot` replicates from
+    `seed`), which leaves training-seed variance out (`covers` says what the interval covers).
+    mdd: the smallest true a - b that this test finds with 80% power at 1 - level, δ(df) · se, at
+    the interval's own df and se (σ_a, σ_b as measured: sigma_a, sigma_b, the stds of se); None for
+    `episodes`. `across`: evaluation settings the results
+    may differ in (`paired.check_same_settings`)."""
     names, xa, xb = seed_outcomes(a, b, seen, tasks, across)
     if not names:
         return None
     diff = float(np.mean([ta.mean() - tb.mean() for ta, tb in zip(xa, xb, strict=True)]))
     out = {"diff": diff, "level": level, "tasks": names, "seeds_a": len(a), "seeds_b": len(b),
            "episodes_per_task": int(xa[0].shape[1])}  # fmt: skip
-    family = [a, b] if family is None else list(family)
-    family += [g for g in (a, b) if not any(_same_results(g, f) for f in family)]
-    ss, df = family_seed_ss(family, a[0], seen, names, across)
-    if df < 1:  # no variant with two seeds: nothing to estimate a seed variance from
-        d = paired_bootstrap([ta[0] for ta in xa], [tb[0] for tb in xb], n_boot=n_boot, seed=seed, level=level)
-        return {**out, "lo": d["lo"], "hi": d["hi"], "differs": d["differs"], "method": "episodes", "df": None,
-                "n_boot": n_boot, "covers": COVERS["episodes"]}  # fmt: skip
     ma = np.mean([ta.mean(-1) for ta in xa], axis=0)  # (S_a,) each seed's mean over tasks of its rates
     mb = np.mean([tb.mean(-1) for tb in xb], axis=0)
-    lo, hi = pooled_t_interval(float(ma.mean() - mb.mean()), ss, df, len(ma), len(mb), level)
+    if _has_spread(ma) and _has_spread(mb):
+        se, df = welch_se_df(ma, mb)
+        var_a, var_b, pooled = float(ma.var(ddof=1)), float(mb.var(ddof=1)), False
+    else:
+        family = [a, b] if family is None else list(family)
+        family += [g for g in (a, b) if not any(_same_results(g, f) for f in family)]
+        ss, df = family_seed_ss(family, a[0], seen, names, across)
+        if df < 1:  # no variant with a seed spread: nothing to estimate a seed variance from
+            d = paired_bootstrap([ta[0] for ta in xa], [tb[0] for tb in xb], n_boot=n_boot, seed=seed, level=level)
+            return {**out, "lo": d["lo"], "hi": d["hi"], "differs": d["differs"], "method": "episodes", "df": None,
+                    "se": None, "pooled": None, "mdd": None, "sigma_a": None, "sigma_b": None, "n_boot": n_boot,
+                    "covers": COVERS["episodes"]}  # fmt: skip
+        var_a = var_b = ss / df
+        se, pooled = math.sqrt(var_a * (1 / len(ma) + 1 / len(mb))), True
+    d = float(ma.mean() - mb.mean())
+    half = t_quantile((1 + level) / 2, df) * se
+    lo, hi = round(d - half, 12), round(d + half, 12)  # as `percentile_interval`, so an exact 0 stays 0
     lo, hi = max(lo, -1.0), min(hi, 1.0)  # a difference of success rates lies in [-1, 1]: at df 1-2 t can pass it
-    return {**out, "lo": lo, "hi": hi, "differs": not lo <= 0.0 <= hi, "method": "t", "df": df,
-            "covers": COVERS["t"]}  # fmt: skip
+    return {**out, "lo": lo, "hi": hi, "differs": not lo <= 0.0 <= hi, "method": "t", "df": df, "se": se,
+            "pooled": pooled, "mdd": _noncentrality(df, 1 - level, 0.8) * se,
+            "sigma_a": math.sqrt(var_a), "sigma_b": math.sqrt(var_b),
+            "covers": COVERS["pooled" if pooled else "t"]}  # fmt: skip
 
 
-# What an interval of `seed_difference` covers, by method: the line reports print beside it.
-COVERS = {"t": "intervals over training seeds (Student t on the per-seed means, the seed variance pooled over "
-               "every variant compared and assumed equal across them; each seed's evaluation noise inside its term)",
+# What an interval of `seed_difference` covers, by method (and, for `t`, whether its variance was pooled):
+# the line reports print beside it.
+COVERS = {"t": "intervals over training seeds (Welch's t on the per-seed means: each variant's own seed variance, "
+               "Welch–Satterthwaite degrees of freedom; each seed's evaluation noise inside its term)",
+          "pooled": "intervals over training seeds with the seed variance pooled over every variant compared and "
+                    "assumed equal across them (a side with one seed, or every seed at 0% or 100%, has none of its "
+                    "own; each seed's evaluation noise inside its term)",
           "episodes": "intervals over episodes only; training-seed variance not included"}  # fmt: skip
 
 
@@ -226,37 +269,53 @@ def evaluation_std(result: dict, seen: bool | None = True) -> float | None:
     return math.sqrt(sum(p * (1 - p) / n for p, n in rates)) / len(rates)
 
 
-def detectable_difference(sigma: float, seeds: int, alpha: float = 0.05, power: float = 0.8) -> float | None:
-    """Smallest difference of two variants' means over `seeds` seeds each that the two-sided t-test
-    of `seed_difference` (df = 2 (seeds - 1)) finds with probability `power` at `alpha`: δ · σ ·
-    sqrt(2 / seeds), with δ the noncentrality at which Student's noncentral t reaches that power
-    (the normal approximation, z_{1-α/2} + z_{power} = 2.80, is 2.0x too small at 2 seeds, 1.34x at
-    3). σ is the std over seeds of one policy's measured mean (training seed and evaluation noise).
-    None below two seeds (no test)."""
+def detectable_difference(sigma: float, seeds: int, alpha: float = 0.05, power: float = 0.8,
+                          sigma_b: float | None = None) -> float | None:  # fmt: skip
+    """Smallest difference of two variants' means over `seeds` seeds each, their seed stds `sigma`
+    and `sigma_b` (default `sigma`), that the two-sided Welch test of `seed_difference` finds with
+    probability `power` at `alpha`: δ · sqrt((σ² + σ_b²) / seeds), δ the noncentrality at which
+    Student's noncentral t at the Welch–Satterthwaite df of those σ (2 (seeds - 1) when equal)
+    reaches that power (the normal approximation, z_{1-α/2} + z_{power} = 2.80, is 2.0x too small
+    at 2 seeds, 1.34x at 3). σ is the std over seeds of one policy's measured mean (training seed and
+    evaluation noise). None below two seeds (no test)."""
     if seeds < 2:
         return None
-    return _noncentrality(2 * (seeds - 1), alpha, power) * sigma * math.sqrt(2 / seeds)
+    va, vb = sigma**2 / seeds, (sigma if sigma_b is None else sigma_b) ** 2 / seeds
+    df = (va + vb) ** 2 / ((va**2 + vb**2) / (seeds - 1)) if va + vb > 0 else 2 * (seeds - 1)
+    return _noncentrality(df, alpha, power) * math.sqrt(va + vb)
 
 
-def _noncentrality(df: int, alpha: float, power: float) -> float:
-    """δ with P(|T'_{df, δ}| > t_{1-α/2, df}) = power (scipy.stats.nct)."""
+_LEGENDRE = np.polynomial.legendre.leggauss(400)  # nodes and weights on [-1, 1]
+
+
+@functools.lru_cache(maxsize=1024)
+def _noncentrality(df: float, alpha: float, power: float) -> float:
+    """δ with P(|T'_{df, δ}| > t_{1-α/2, df}) = power. The power is integrated over R = sqrt(χ²_df),
+    the t's denominator times sqrt(df): E_R[Φ(δ - c R/√df) + Φ(-δ - c R/√df)], by Gauss–Legendre on
+    √df ± 12 (scipy.stats.nct returns NaN near df = 1, where a Welch df of two seeds a side lies)."""
     from scipy.optimize import brentq
-    from scipy.stats import nct
+    from scipy.special import ndtr
+    from scipy.stats import chi
 
-    crit = t_quantile(1 - alpha / 2, df)
+    x, w = _LEGENDRE
+    lo, hi = max(0.0, math.sqrt(df) - 12.0), math.sqrt(df) + 12.0
+    r = lo + (hi - lo) * (x + 1) / 2
+    weights = w * (hi - lo) / 2 * chi.pdf(r, df)
+    shift = t_quantile(1 - alpha / 2, df) * r / math.sqrt(df)
 
     def gap(delta: float) -> float:
-        return float(nct.sf(crit, df, delta) + nct.cdf(-crit, df, delta)) - power
+        return float(weights @ (ndtr(delta - shift) + ndtr(-delta - shift))) - power
 
-    hi = crit + 4.0
-    while gap(hi) < 0:
-        hi *= 2
-    return float(brentq(gap, 0.0, hi, xtol=1e-10))
+    top = t_quantile(1 - alpha / 2, df) + 4.0
+    while gap(top) < 0:
+        top *= 2
+    return float(brentq(gap, 0.0, top, xtol=1e-10))
 
 
-def seeds_needed(sigma: float, difference: float, alpha: float = 0.05, power: float = 0.8) -> int:
+def seeds_needed(sigma: float, difference: float, alpha: float = 0.05, power: float = 0.8,
+                 sigma_b: float | None = None) -> int:  # fmt: skip
     """Seeds per variant for `detectable_difference` to reach `difference` (at least 2)."""
     seeds = 2
-    while detectable_difference(sigma, seeds, alpha, power) > difference and seeds < 100_000:
+    while detectable_difference(sigma, seeds, alpha, power, sigma_b) > difference and seeds < 100_000:
         seeds += 1
     return seeds
