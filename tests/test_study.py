@@ -259,7 +259,9 @@ def fake_stages(monkeypatch):
     def fake_eval(run, out, cfg, progress, episodes=None):
         out.mkdir(parents=True)
         p = 0.8 if "unilact" in str(run) else 0.3
-        r = result({t: list(rng.random(episodes) < p) for t in ("reach-v3", "drawer-close-v3")}, {"reach-v3"})
+        solved = int(p * episodes) + bool(re.search(r"-s1(/|$)", str(run)))  # seen task: seeds one episode apart
+        r = result({"reach-v3": list(np.arange(episodes) < solved), "drawer-close-v3": list(rng.random(episodes) < p)},
+                   {"reach-v3"})  # fmt: skip
         (out / "eval.json").write_text(json.dumps({**r, "wall_s": 1.0}))
 
     def fake_transfer(run, results, name):
@@ -311,13 +313,18 @@ def test_a_study_exports_each_cell_and_reports_partial_results_as_partial(tmp_pa
     assert set(row) >= {"seed", "seen", "unseen", "overall", "episodes_per_task"} and row["episodes_per_task"] == 20
     c = next(c for c in s["comparisons"] if (c["a"], c["b"], c["budget"], c["split"]) == ("unilact", "rgb", "1", "seen"))
     assert c["diff"] > 0 and c["ci95"][0] > 0 and c["differs"]  # 80% vs 30%: told apart
-    assert c["df"] == 4  # the seed variance of the budget's 4 variants at 2 seeds, each counted once
+    assert c["df"] == pytest.approx(2.0) and not c["pooled"]  # Welch on the pair's own seeds: equal spreads, df 2
+    assert c["mdd"] < 0.5 and c["seeds_for_10_points"] >= 2
     text = (results / "report.md").read_text()
     assert "(complete)" in text and "UniLACT (UniLARN latents) is above" in text
     assert "Coverage: intervals over training seeds" in text and "- Policy head: the cpu presets' skip route" in text
     assert (results / "success_vs_demos.png").is_file() and (results / "per_task.png").is_file()
     # one verdict per budget naming its comparison, the unseen tasks per policy, the latents' transfer
-    assert "- At 1 demos per seen task, UniLACT (UniLARN latents) is " in text and "than no latent pretraining" in text
+    assert "- At 1 demos per seen task, UniLACT (UniLARN latents) against no latent pretraining" in text
+    assert "- What the seeds cover: each policy seed draws its stage-2 and stage-3 training" in text
+    assert "one LAM per mode and one draw of the collected episodes" in text  # what they do not cover
+    assert text.count("σ, the one seed-to-seed spread of this report") == 1 and "pooled over variants (and" not in text
+    assert set(s["seed_sigma"]["variants"]["unilact"]["1"]) == {"seeds", "sigma", "sigma_eval", "sigma_train"}
     assert "| UniLACT (UniLARN latents) | 1 | 0 | " in text and "## Unseen tasks: successes per policy" in text
     assert s["unseen_successes"]["none"]["all"]["1"]["drawer-close-v3"][1] == 20
     assert "reach-v3" in s["seen_successes"]["none"]["all"]["1"] and "drawer-close-v3" not in s["seen_successes"]["none"]["all"]["1"]
@@ -372,16 +379,34 @@ def test_the_verdict_claims_only_what_the_intervals_support():
     cfg = load_config("cpu")
     none = verdict(cfg, summary([("unilact", "rgb", 0.05, -0.01, 0.11), ("unilact", "none", -0.02, -0.08, 0.04),
                                  ("rgb", "none", 0.09, 0.02, 0.16)]))  # fmt: skip
-    assert "shows no difference at this scale" in none and "above" not in none and "below" not in none
+    assert "is not shown to differ from" in none and "above" not in none and "below" not in none
+    assert "none of them resolved (an interval reaching ±10 points or a detectable difference" in none  # no MDD
     win = verdict(cfg, summary([("unilact", "rgb", 0.08, 0.02, 0.14), ("unilact", "none", 0.03, -0.03, 0.09)]))
     assert "is above RGB-only latents (Moto-style) on seen tasks at 10 demos per task (+8.0 [+2.0, +14.0] points)" in win
-    assert "no difference at this scale in its other 1 comparisons" in win
+    assert "is not shown to differ in its other 1 comparisons (intervals contain 0, not resolved" in win
     loss = verdict(cfg, summary([("unilact", "none", -0.1, -0.15, -0.05)], complete=False))
     assert loss.startswith("Partial results (3 of 24 cells)") and "below no latent pretraining" in loss
     assert "nothing can be concluded" in verdict(cfg, {**summary([]), "complete": False})
     assert "(3 policy seeds per side × 50 episodes per task)" in win and "evaluation noise only" not in win
     one = verdict(cfg, summary([("unilact", "rgb", 0.08, 0.02, 0.14)], complete=False, seeds=1))
     assert "1 policy seed per side" in one and "covers evaluation noise only" in one  # not a seed-level claim
+
+
+def test_an_interval_that_contains_0_is_no_difference_only_with_a_small_detectable_difference():
+    from unilact.study import _difference, budget_verdicts
+
+    cfg = load_config("cpu")
+    s = summary([("unilact", "rgb", 0.01, -0.02, 0.04), ("unilact", "none", -0.11, -1.0, 1.0)])
+    s["comparisons"][0]["mdd"], s["comparisons"][1]["mdd"] = 0.05, 1.70  # 5 and 170 points
+    assert _difference(s["comparisons"][0]).endswith(", no difference")
+    assert _difference(s["comparisons"][1]).endswith(", not resolved")
+    assert _difference({**s["comparisons"][0], "mdd": None}).endswith(", not resolved")  # over episodes only
+    text = verdict(cfg, s)
+    assert "1 of them not resolved (an interval reaching ±10 points or a detectable difference of 10" in text
+    wide = {**s["comparisons"][0], "ci95": [-0.104, 0.001]}  # a small MDD, but 10 points not ruled out
+    assert _difference(wide).endswith(", not resolved")
+    s = {**s, "variants": {}, "protocol": {"training_demos_per_seen_task": 42}}
+    assert "not resolved on seen tasks (-11.0 points [-100.0, +100.0]; MDD 170.0 points)" in budget_verdicts(cfg, s)[0]
 
 
 def test_each_budgets_sentence_says_what_is_not_measured_yet():
@@ -391,8 +416,8 @@ def test_each_budgets_sentence_says_what_is_not_measured_yet():
     s = {**summary([("unilact", "none", 0.1, 0.05, 0.15)], complete=False), "variants": {},
          "protocol": {"training_demos_per_seen_task": 42}}
     ten, every = budget_verdicts(cfg, s)
-    assert ten.endswith("is better on seen tasks (+10.0 points [+5.0, +15.0]) than no latent pretraining "
-                        "(4,000 steps); unseen tasks not measured yet.")  # fmt: skip
+    assert ten == ("At 10 demos per seen task, UniLACT (UniLARN latents) against no latent pretraining (4,000 steps): "
+                   "better on seen tasks (+10.0 points [+5.0, +15.0]); unseen tasks not measured yet.")  # fmt: skip
     assert every == ("At all (≈ 42) demos per seen task, UniLACT (UniLARN latents) against no latent pretraining "
                      "(4,000 steps): not measured yet.")
 

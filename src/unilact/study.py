@@ -497,16 +497,18 @@ def _pairs(cfg: Config) -> list[tuple[str, str]]:
 
 def _family(cfg: Config, found: dict, budget) -> list[list[dict]]:
     """The comparison family of a budget: every variant's per-seed results at it (those with any), whose
-    seed variance `study_stats.seed_difference` pools, as `seed_sigma` pools it per budget."""
+    seed variance `study_stats.seed_difference` pools for a pair with a side that has no spread of its own."""
     return [rs for v in cfg.study.variants if (rs := _seed_results(cfg, found, v, budget))]
 
 
 def comparisons(cfg: Config, found: dict) -> list[dict]:
     """Paired differences a - b per pair, budget and split, with 95% intervals over training seeds
-    (`study_stats.seed_difference`: Student t on the per-seed means, the seed variance pooled over
-    every variant of the budget, `_family`; episodes only where no variant of the budget has two
-    seeds, `method`); diff and ci95 are None while either side has no seed."""
-    from unilact.eval.study_stats import seed_difference
+    (`study_stats.seed_difference`: Welch's t on the per-seed means, each side's own seed variance;
+    the variance pooled over every variant of the budget, `_family`, where a side has no spread of
+    its own, `pooled`; episodes only where no variant of the budget has one, `method`), the
+    detectable difference at the interval's df (`mdd`) and the seeds a side that would bring it to
+    RESOLVED_MDD (not for a pooled σ); diff and ci95 are None while either side has no seed."""
+    from unilact.eval.study_stats import seed_difference, seeds_needed
 
     rows = []
     for a, b in _pairs(cfg):
@@ -523,6 +525,10 @@ def comparisons(cfg: Config, found: dict) -> list[dict]:
                              "ci95": None if d is None else [d["lo"], d["hi"]],
                              "differs": None if d is None else d["differs"], "seeds_a": len(ra), "seeds_b": len(rb),
                              "method": None if d is None else d["method"], "df": None if d is None else d["df"],
+                             "pooled": None if d is None else d["pooled"], "mdd": None if d is None else d["mdd"],
+                             # at S seeds a side the Welch df of these σ, the interval's own when S_a = S_b
+                             "seeds_for_10_points": seeds_needed(d["sigma_a"], RESOLVED_MDD, sigma_b=d["sigma_b"])
+                             if d is not None and d["method"] == "t" and not d["pooled"] else None,
                              "episodes_per_task": None if d is None else d["episodes_per_task"]})  # fmt: skip
     return rows
 
@@ -547,32 +553,24 @@ def per_task(cfg: Config, found: dict) -> dict:
 
 
 def seed_sigma(cfg: Config, found: dict) -> dict:
-    """Seed-to-seed σ of the seen mean (std over seeds, pooled over variants), per budget and in
-    all, its evaluation-noise part, and the resulting minimum detectable difference (docs/study.md)."""
+    """σ, the one seed-to-seed spread of the study: per variant and budget, the std over its seeds of
+    its seen mean (the σ that variant's side of a Welch interval uses, docs/study.md), with its
+    evaluation-noise part σ_eval and σ_train = sqrt(max(0, σ² − σ_eval²)); None below two seeds."""
     from unilact.eval.study_stats import evaluation_std
 
-    st = cfg.study
-    groups = {b: [[found[c]["eval"]["seen"] for c in study_cells(cfg) if (c.variant, c.budget) == (v, b) and c in found]
-                  for v in st.variants] for b in st.budgets}  # fmt: skip
-    noise = [evaluation_std(f["eval"], seen=True) for f in found.values()]
-    noise = [x for x in noise if x is not None]
-    sigma_eval = float(np.sqrt(np.mean(np.square(noise)))) if noise else None
-    out = {"alpha": 0.05, "power": 0.8, "seeds": st.seeds, "episodes_per_task": st.episodes_per_task,
-           "sigma_eval": sigma_eval, "budgets": {str(b): _sigma_row(groups[b], sigma_eval, st.seeds) for b in st.budgets}}  # fmt: skip
-    out["pooled"] = _sigma_row([g for b in st.budgets for g in groups[b]], sigma_eval, st.seeds)
-    return out
-
-
-def _sigma_row(groups: list[list[float]], sigma_eval: float | None, seeds: int) -> dict:
-    from unilact.eval.study_stats import detectable_difference, pooled_seed_std, seeds_needed
-
-    sigma, dof = pooled_seed_std(groups)
-    row = {"sigma": sigma, "dof": dof, "sigma_train": None, "mdd": None, "seeds_for_10_points": None}
-    if sigma is not None:
-        used = max(sigma, sigma_eval or 0.0)  # a measured σ below the evaluation noise is chance
-        row.update(sigma_train=float(np.sqrt(max(0.0, sigma**2 - (sigma_eval or 0.0) ** 2))),
-                   mdd=detectable_difference(used, seeds), seeds_for_10_points=seeds_needed(used, 0.10))  # fmt: skip
-    return row
+    st, out = cfg.study, {}
+    for v in st.variants:
+        for b in st.budgets:
+            evals = [found[c]["eval"] for c in study_cells(cfg) if (c.variant, c.budget) == (v, b) and c in found]
+            seen = [e["seen"] for e in evals if e.get("seen") is not None]
+            noise = [x for e in evals if (x := evaluation_std(e, seen=True)) is not None]
+            sigma = float(np.std(seen, ddof=1)) if len(seen) >= 2 else None
+            sigma_eval = float(np.sqrt(np.mean(np.square(noise)))) if noise else None
+            sigma_train = (float(np.sqrt(max(0.0, sigma**2 - (sigma_eval or 0.0) ** 2))) if sigma is not None
+                           else None)  # fmt: skip
+            out.setdefault(v, {})[str(b)] = {"seeds": len(seen), "sigma": sigma, "sigma_eval": sigma_eval,
+                                             "sigma_train": sigma_train}  # fmt: skip
+    return {"alpha": 0.05, "power": 0.8, "episodes_per_task": st.episodes_per_task, "variants": out}
 
 
 def _protocol(cfg: Config) -> dict:
@@ -639,12 +637,25 @@ def _budget_label(summary: dict, budget: str) -> str:
     return f"all (≈ {summary['protocol']['training_demos_per_seen_task']})"
 
 
+# An interval that contains 0 reads "no difference" only where it excludes every difference of this size
+# (points / 100) and the comparison would have found one 80% of the time; otherwise it is not resolved.
+RESOLVED_MDD = 0.10
+
+
+def _resolved(row: dict) -> bool:
+    """Whether a comparison whose interval contains 0 says "no difference" (its MDD under RESOLVED_MDD
+    and its interval inside ±RESOLVED_MDD) rather than "not resolved" (either larger, or no MDD:
+    intervals over episodes only)."""
+    lo, hi = row["ci95"]
+    return row.get("mdd") is not None and row["mdd"] < RESOLVED_MDD and -RESOLVED_MDD < lo and hi < RESOLVED_MDD
+
+
 def _difference(row: dict) -> str:
     if row["diff"] is None:
         return "missing"
     lo, hi = row["ci95"]
-    text = f"{100 * row['diff']:+.1f} [{100 * lo:+.1f}, {100 * hi:+.1f}]"
-    return text if row["differs"] else f"{text}, no difference"
+    text = f"{100 * row['diff']:+.1f} [{100 * lo:+.1f}, {100 * hi:+.1f}]" + (", σ pooled" if row.get("pooled") else "")
+    return text if row["differs"] else f"{text}, {'no difference' if _resolved(row) else 'not resolved'}"
 
 
 def verdict(cfg: Config, summary: dict) -> str:
@@ -689,12 +700,21 @@ def verdict(cfg: Config, summary: dict) -> str:
 
     better = [r for r in mine if r["differs"] and r["diff"] > 0]
     worse = [r for r in mine if r["differs"] and r["diff"] < 0]
+    level = [r for r in mine if not r["differs"]]
+    unresolved = sum(not _resolved(r) for r in level)
+    if unresolved == len(level):
+        how = "none of them resolved" if len(level) > 1 else "not resolved"
+    else:
+        how = f"{unresolved} of them not resolved" if unresolved else "each resolved"
+    how += (f" (an interval reaching ±{100 * RESOLVED_MDD:.0f} points or a detectable difference of "
+            f"{100 * RESOLVED_MDD:.0f} points or more: a difference that large is not ruled out)" if unresolved else
+            f" (within ±{100 * RESOLVED_MDD:.0f} points, a detectable difference under {100 * RESOLVED_MDD:.0f})")  # fmt: skip
     if not better and not worse:
-        return (f"{lead}{who} shows no difference at this scale ({scale}) from {against}: every one of its "
-                f"{len(mine)} paired 95% intervals (seen and unseen tasks, every demo budget) contains 0.")  # fmt: skip
+        return (f"{lead}{who} is not shown to differ from {against} at this scale ({scale}): every one of its "
+                f"{len(mine)} paired 95% intervals (seen and unseen tasks, every demo budget) contains 0, {how}.")  # fmt: skip
     parts = ([clause("above", better)] if better else []) + ([clause("below", worse)] if worse else [])
-    rest = len(mine) - len(better) - len(worse)
-    tail = f", and shows no difference at this scale in its other {rest} comparisons (intervals contain 0)" if rest else ""
+    tail = (f", and is not shown to differ in its other {len(level)} comparisons (intervals contain 0, {how})"
+            if level else "")  # fmt: skip
     return f"{lead}{who} is {', and '.join(parts)}{tail} ({scale})."
 
 
@@ -753,15 +773,17 @@ def budget_verdicts(cfg: Config, s: dict) -> list[str]:
             if r is None or r["diff"] is None:
                 missing.append(split)
                 continue
-            word = ("better" if r["diff"] > 0 else "worse") if r["differs"] else "no different"
+            word = (("better" if r["diff"] > 0 else "worse") if r["differs"] else
+                    "no different" if _resolved(r) else "not resolved")  # fmt: skip
             lo, hi = r["ci95"]
-            parts.append(f"{word} on {split} tasks ({100 * r['diff']:+.1f} points [{100 * lo:+.1f}, {100 * hi:+.1f}])")
-        head = f"At {_budget_label(s, budget)} demos per seen task, {variant_label(cfg, a)}"
+            mdd = f"; MDD {100 * r['mdd']:.1f} points" if r.get("mdd") is not None and not r["differs"] else ""
+            parts.append(f"{word} on {split} tasks ({100 * r['diff']:+.1f} points [{100 * lo:+.1f}, {100 * hi:+.1f}]{mdd})")
+        head = f"At {_budget_label(s, budget)} demos per seen task, {variant_label(cfg, a)} against {variant_label(cfg, b)}"
         if not parts:
-            out.append(f"{head} against {variant_label(cfg, b)}: not measured yet.")
+            out.append(f"{head}: not measured yet.")
             continue
         rest = f"; {' and '.join(missing)} tasks not measured yet" if missing else ""
-        out.append(f"{head} is {' and '.join(parts)} than {variant_label(cfg, b)}{rest}.")
+        out.append(f"{head}: {'; '.join(parts)}{rest}.")
     return out
 
 
@@ -808,6 +830,11 @@ def _protocol_lines(cfg: Config, s: dict) -> list[str]:
             "are still non-held-out frames that stages 1–2 use as action-free video.",
             f"- One LAM per latent mode, trained once ({pr['steps']['lam']:,} steps, seed {s['lam_seed']}, fixed for "
             "every policy seed) on every non-held-out episode, video and demo frames, without actions.",
+            "- What the seeds cover: each policy seed draws its stage-2 and stage-3 training, and its evaluation "
+            "noise is inside its mean, so the intervals over seeds cover those. They do not cover the LAM or the "
+            "data: one LAM per mode and one draw of the collected episodes, held-out split and budget demos serve "
+            "every seed, so a LAM trained with another seed, or another demo draw, could move every seed of a "
+            "variant together.",
             f"- Policy seeds 0–{cfg.study.seeds - 1} (stage-2 and stage-3 seeds). Pretrained variants: "
             f"{pr['steps']['pretrain']:,} steps of latent pretraining (once per seed, whatever the budget) + "
             f"{pr['steps']['finetune']:,} of fine-tuning; " + ", ".join(f"`{v}` = {variant_label(cfg, v)}"
@@ -839,49 +866,52 @@ def _success_lines(cfg: Config, s: dict) -> list[str]:
 def _comparison_lines(cfg: Config, s: dict) -> list[str]:
     lines = ["## Paired differences (percentage points)", "",
              "a − b of the mean over tasks of the per-task success rate (each variant averaged over its seeds), "
-             "with its 95% interval over training seeds: Student's t on the per-seed means (each seed's "
-             "mean over the same layout seeds, so the layouts' own difficulty cancels and each seed's evaluation noise "
-             "is inside its term), with the seed variance pooled over every variant at the same demo budget "
-             "(Σ (seeds − 1) degrees of freedom over them; equal seed variance across the variants assumed). "
-             "An interval that contains 0 is no difference.", "",
+             "with its 95% interval over training seeds: Welch's t on the per-seed means (each seed's mean over the "
+             "same layout seeds, so the layouts' own difficulty cancels and each seed's evaluation noise is inside its "
+             "term), each side with its own seed variance (σ, next section) and the Welch–Satterthwaite degrees of "
+             "freedom (df); a variance pooled over the variants of a budget would assume they spread alike, and its "
+             "intervals lose their coverage when they do not (`experiments/study-intervals`). MDD: the smallest "
+             "true difference the same test finds 80% of the time at α = 0.05, at the interval's own σ and df "
+             "(δ · se, δ the noncentrality at which Student's t at that df reaches that power); then the seeds a "
+             "side at which the same σ would bring it to "
+             f"{100 * RESOLVED_MDD:.0f} points. An interval that contains 0 reads **no difference** where it lies "
+             f"within ±{100 * RESOLVED_MDD:.0f} points and its MDD is under {100 * RESOLVED_MDD:.0f}, and **not "
+             "resolved** otherwise: a difference that large is not ruled out.", "",
              f"Coverage: {COVERS['t']}.", "",
-             "| a − b | demos per task | seen | unseen |", "|---|---|---|---|"]  # fmt: skip
+             "| a − b | demos per task | seen | unseen | df (seen) | MDD (seen) | seeds a side for a 10-point MDD |",
+             "|---|---|---|---|---|---|---|"]  # fmt: skip
+    done = [r for r in s["comparisons"] if r["diff"] is not None]
+    if any(r.get("pooled") for r in done):
+        lines[4] = lines[4][:-1] + f"; rows marked σ pooled: {COVERS['pooled']}."
     if _episodes_only(s["comparisons"]):
-        lines[4] = (f"Coverage: {COVERS['t']}; where no variant of the budget has a seed spread to pool (one seed "
-                    f"each, or every seed at 0% or 100%), {COVERS['episodes']} "
-                    f"(the paired bootstrap over episodes, {cfg.study.n_boot:,} replicates): that interval says "
-                    "nothing yet about another training seed.")  # fmt: skip
+        lines[4] = (lines[4][:-1] + f"; where no variant of the budget has a seed spread (one seed each, or every "
+                    f"seed at 0% or 100%), {COVERS['episodes']} (the paired bootstrap over episodes, "
+                    f"{cfg.study.n_boot:,} replicates): that interval says nothing yet about another training seed.")  # fmt: skip
     rows = {(r["a"], r["b"], r["budget"], r["split"]): r for r in s["comparisons"]}
     for a, b in _pairs(cfg):
         for budget in (str(x) for x in cfg.study.budgets):
             cells = [_difference(rows[(a, b, budget, sp)]) if (a, b, budget, sp) in rows else "– (no task)" for sp in SPLITS]
+            seen = rows.get((a, b, budget, "seen")) or {}
+            power = [f"{seen['df']:.1f}" if seen.get("df") is not None else "–",
+                     _pct(seen.get("mdd")), str(seen.get("seeds_for_10_points") or "–")]  # fmt: skip
             lines.append(f"| {variant_label(cfg, a)} − {variant_label(cfg, b)} | {_budget_label(s, budget)} | "
-                         f"{cells[0]} | {cells[1]} |")  # fmt: skip
+                         f"{cells[0]} | {cells[1]} | {' | '.join(power)} |")  # fmt: skip
     return [*lines, ""]
 
 
 def _sigma_lines(cfg: Config, s: dict) -> list[str]:
     sg = s["seed_sigma"]
-    pooled = sg["pooled"]
-    lines = ["## Seed-to-seed variation and the detectable difference", ""]
-    if pooled["sigma"] is None:
-        return [*lines, "Not measurable yet: no (variant, budget) has two finished seeds.", ""]
-    lines += [f"σ = std over seeds of a policy's seen mean, pooled over variants (and budgets), "
-              f"sqrt(Σ (x − x̄_group)² / Σ (S_group − 1)): **{_pct(pooled['sigma'])} points** ({pooled['dof']} degrees of "
-              f"freedom). Evaluation noise alone, sqrt(Σ_t p_t(1 − p_t)/n) / K over the K seen tasks at n = "
-              f"{sg['episodes_per_task']} episodes, is {_pct(sg['sigma_eval'])} points, leaving σ_train = sqrt(σ² − "
-              f"σ_eval²) = {_pct(pooled['sigma_train'])} points of training-seed spread.", "",
-              f"Minimum detectable difference of two variants' seen means at α = 0.05 (two-sided) and 80% power, "
-              f"with S = {sg['seeds']} seeds each, by the t-test of the intervals above: MDD = δ · σ · sqrt(2 / S), "
-              "δ the noncentrality at which Student's t with 2 (S − 1) degrees of freedom reaches that power "
-              "(5.65 at 2 seeds, 3.76 at 3, 3.20 at 5; the normal approximation's 2.80 holds only for many seeds), "
-              "σ at least the evaluation noise. Seeds per variant for a 10-point MDD: the fewest S whose MDD is "
-              "10 points or less.", "",
-              "| demos per task | σ (points) | σ_train | MDD (points) | seeds for a 10-point MDD |", "|---|---|---|---|---|"]  # fmt: skip
-    for key, row in [*sg["budgets"].items(), ("pooled", pooled)]:
-        label = "all budgets, pooled" if key == "pooled" else _budget_label(s, key)
-        lines.append(f"| {label} | {_pct(row['sigma'])} | {_pct(row['sigma_train'])} | {_pct(row['mdd'])} | "
-                     f"{row['seeds_for_10_points'] or '–'} |")  # fmt: skip
+    lines = ["## Seed-to-seed variation", "",
+             "σ, the one seed-to-seed spread of this report: the std over a variant's seeds of its seen mean at one "
+             "demo budget (training seed and evaluation noise), each variant and budget its own; it is that side's σ "
+             "in the seen intervals and MDD above. σ_eval: evaluation noise alone, sqrt(Σ_t p_t(1 − p_t)/n) / K over "
+             f"the K seen tasks at n = {sg['episodes_per_task']} episodes (root mean square over the seeds); σ_train = "
+             "sqrt(max(0, σ² − σ_eval²)), the training-seed part.", "",
+             "| variant | demos per task | seeds | σ (points) | σ_eval | σ_train |", "|---|---|---|---|---|---|"]  # fmt: skip
+    for v, budgets in sg["variants"].items():
+        for b, row in budgets.items():
+            lines.append(f"| {variant_label(cfg, v)} | {_budget_label(s, b)} | {row['seeds']} | {_pct(row['sigma'])} | "
+                         f"{_pct(row['sigma_eval'])} | {_pct(row['sigma_train'])} |")  # fmt: skip
     return [*lines, ""]
 
 
