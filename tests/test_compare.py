@@ -13,9 +13,15 @@ from unilact.eval.compare import compare_markdown, compare_results, load_result,
 SEEN = {"reach-v3", "push-v3"}
 
 
+SETTINGS = {"seed": 0, "seed_stream": "eval_seed", "episodes": 20, "max_steps": 150, "execute": 5,
+            "execute_setting": None, "num_envs": 5, "camera": "near", "resolution": 64, "instructions": "train",
+            "decode": True}  # fmt: skip
+
+
 def policy(first: dict[str, int], n: int = 20) -> dict:
-    """Solves the first `first[task]` of the `n` layouts of each task (same layouts for every policy)."""
-    return result({t: list(np.arange(n) < k) for t, k in first.items()}, SEEN)
+    """Solves the first `first[task]` of the `n` layouts of each task (same layouts for every policy),
+    evaluated with SETTINGS."""
+    return {**result({t: list(np.arange(n) < k) for t, k in first.items()}, SEEN), "settings": dict(SETTINGS)}
 
 
 def write(tmp_path, name: str, r: dict, folder: bool = False) -> str:
@@ -85,7 +91,7 @@ def test_one_seed_each_says_the_spread_is_unmeasured():
 def test_results_on_other_layouts_are_refused(tmp_path, capsys):
     a = write(tmp_path, "a.json", policy({"reach-v3": 5, "push-v3": 5}))
     other = result({"reach-v3": [True] * 20, "push-v3": [True] * 20}, SEEN, seed0=7)
-    b = write(tmp_path, "b.json", other)
+    b = write(tmp_path, "b.json", {**other, "settings": dict(SETTINGS)})
     assert main(["compare", f"a={a}", f"b={b}"]) == 2
     err = capsys.readouterr().err
     assert "b.json (b)" in err and "not paired" in err and "other layouts" in err
@@ -93,15 +99,15 @@ def test_results_on_other_layouts_are_refused(tmp_path, capsys):
 
 def test_evaluations_with_other_step_limits_are_refused(tmp_path, capsys):
     a, b = policy({"reach-v3": 5, "push-v3": 5}), policy({"reach-v3": 6, "push-v3": 5})
-    a["settings"], b["settings"] = {"max_steps": 150, "seed": 0}, {"max_steps": 250, "seed": 0}
+    a["settings"]["max_steps"], b["settings"]["max_steps"] = 150, 250
     assert main(["compare", f"a={write(tmp_path, 'a.json', a)}", f"b={write(tmp_path, 'b.json', b)}"]) == 2
     err = capsys.readouterr().err
-    assert "b.json (b) and" in err and "settings.max_steps: 150 vs 250" in err
+    assert "a.json (a) and" in err and "b.json (b)" in err and "settings.max_steps: 150 vs 250" in err
 
 
 def test_a_comparison_across_a_setting_on_purpose_says_so(tmp_path, capsys):
     a, b = policy({"reach-v3": 5, "push-v3": 5}), policy({"reach-v3": 6, "push-v3": 5})
-    a["settings"], b["settings"] = {"camera": "near", "max_steps": 150}, {"camera": "workspace", "max_steps": 150}
+    b["settings"]["camera"] = "workspace"
     files = [f"a={write(tmp_path, 'a.json', a)}", f"b={write(tmp_path, 'b.json', b)}"]
     assert main(["compare", *files]) == 2 and "settings.camera: 'near' vs 'workspace'" in capsys.readouterr().err
     assert main(["compare", *files, "--across", "camera"]) == 0
@@ -143,3 +149,56 @@ def test_tasks_restricts_every_result_and_recomputes_its_means(tmp_path, capsys)
     assert s["variants"]["wide"]["unseen"]["mean"] is None and s["pairs"][0]["diff"] == pytest.approx(0.2)
     assert main(["compare", f"wide={wide}", f"narrow={narrow}", "--tasks", "drawer-close-v3"]) == 2
     assert "narrow.json has no task drawer-close-v3" in capsys.readouterr().err
+
+
+def provenance(r: dict, sha: str, commit: str = "c0", torch: str = "2.13.0", lam: str | None = "l0",
+               variant: str = "unilarn") -> dict:
+    """`r` as evaluated from a policy of weights `sha` and LAM `lam` by code `commit` on `torch`."""
+    return {**r, "code": {"commit": commit, "dirty": False}, "torch": torch,
+            "policy": {"path": f"runs/{sha}", "sha256": sha, "variant": variant,
+                       "lam": {"path": "runs/lam", "sha256": lam} if lam else None}}  # fmt: skip
+
+
+@pytest.mark.parametrize("change, named", [
+    (lambda a, b: b.pop("settings"), "b.json (b) records no `settings`"),
+    (lambda a, b: b["settings"].pop("num_envs"), "b.json (b) does not record settings.num_envs"),
+    (lambda a, b: b["settings"].update(num_envs=1), "settings.num_envs: 5 vs 1"),
+    (lambda a, b: b["settings"].update(seed_stream="other"), "settings.seed_stream: 'eval_seed' vs 'other'"),
+    (lambda a, b: b.update(provenance(b, "w1", commit="c1")), "code (commit, uncommitted changes) differs"),
+    (lambda a, b: b.update(provenance(b, "w1", torch="2.7.0")), "torch differs ('2.13.0' vs '2.7.0')"),
+    (lambda a, b: b.update(provenance(b, "w1", lam="l1")), "policy.lam.sha256 differs ('l0' vs 'l1')"),
+    (lambda a, b: b.update(provenance(b, "w0")), "the same policy twice (policy.sha256 w0"),
+    (lambda a, b: b.pop("code"), "b.json (b) does not record code")])  # fmt: skip
+def test_a_comparison_refuses_what_it_cannot_check_or_what_differs_naming_both_files(tmp_path, capsys, change, named):
+    a = provenance(policy({"reach-v3": 5, "push-v3": 5}), "w0")
+    b = provenance(policy({"reach-v3": 6, "push-v3": 5}), "w1")
+    change(a, b)
+    files = [f"a={write(tmp_path, 'a.json', a)}", f"b={write(tmp_path, 'b.json', b)}"]
+    assert main(["compare", *files]) == 2
+    err = capsys.readouterr().err
+    assert named in err and "a.json (a) and " in err and "b.json (b)" in err, err
+
+
+def test_policies_of_other_variants_have_other_lams_and_a_field_can_be_compared_across(tmp_path, capsys):
+    a = provenance(policy({"reach-v3": 5, "push-v3": 5}), "w0")
+    rgb = provenance(policy({"reach-v3": 6, "push-v3": 5}), "w1", lam="l1", variant="rgb")
+    none = provenance(policy({"reach-v3": 6, "push-v3": 5}), "w2", lam=None, variant="none")
+    assert main(["compare", f"a={write(tmp_path, 'a.json', a)}", f"rgb={write(tmp_path, 'rgb.json', rgb)}",
+                 f"none={write(tmp_path, 'none.json', none)}", "--n-boot", "200"]) == 0  # fmt: skip
+    capsys.readouterr()
+    later = provenance(policy({"reach-v3": 6, "push-v3": 5}), "w3", commit="c1")
+    files = [f"a={write(tmp_path, 'a.json', a)}", f"later={write(tmp_path, 'later.json', later)}", "--n-boot", "200"]
+    assert main(["compare", *files]) == 2
+    assert main(["compare", *files, "--across", "code"]) == 0
+    assert "Compared across code (" in capsys.readouterr().out
+
+
+def test_a_refusal_inside_seed_difference_names_its_files(tmp_path):
+    from unilact.eval.study_stats import seed_difference
+
+    a = load_result(write(tmp_path, "a.json", policy({"reach-v3": 5, "push-v3": 5})))
+    b = policy({"reach-v3": 6, "push-v3": 5})
+    b["settings"]["max_steps"] = 250
+    b = load_result(write(tmp_path, "b.json", b))
+    with pytest.raises(UnilactError, match=r"a.json and .*b.json: not paired: .*settings.max_steps: 150 vs 250"):
+        seed_difference([a], [b], seen=True)

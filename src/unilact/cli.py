@@ -113,6 +113,13 @@ def cmd_train_lam(args) -> int:
     return 0
 
 
+def cmd_lam_report(args) -> int:
+    from unilact.train.stage1 import report_lam
+
+    print(f"{report_lam(args.lam, progress=not args.quiet)}: rewritten")
+    return 0
+
+
 def cmd_label(args) -> int:
     from unilact.train.stage1 import label_dataset
 
@@ -395,6 +402,11 @@ def build_parser() -> argparse.ArgumentParser:
     _add_config_args(p)
     p.set_defaults(func=cmd_train_lam)
 
+    p = sub.add_parser("lam-report", help="rewrite a trained LAM's stage-1 report from its weights and data")
+    p.add_argument("--lam", required=True, help="a `unilact train-lam` run directory")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_lam_report)
+
     p = sub.add_parser(
         "label", help="run a trained LAM once over a dataset; store z_rgb/z_depth/z_unified in its cache"
     )
@@ -524,7 +536,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--tasks", help="compare over these tasks only (a,b,c; every result must have run them), "
                    "e.g. a 10-task pipeline evaluation against 7-task runs")  # fmt: skip
     p.add_argument("--across", metavar="SETTING[,SETTING]", help="evaluation settings the results may differ in "
-                   "on purpose (e.g. camera); any other difference of settings is refused")  # fmt: skip
+                   "on purpose (e.g. camera), or code, torch, lam; any other difference is refused")  # fmt: skip
     p.add_argument("--out", help="also write the Markdown report here")
     p.add_argument("--json", help="also write the summary (fractions, intervals) as JSON here")
     p.add_argument("--plot", help="also write a per-task bar chart (PNG) here")

@@ -6,9 +6,12 @@ Each EVAL is an `eval.json` (or the folder holding one); several under one name 
 variant's training seeds. `unilact study` does the same for the cells it trains itself; this is
 for runs made with `finetune` / `pretrain` and a preset of one's own (e.g. `cpu_long`).
 
-Every result must have run the same tasks on the same layout seeds with the same evaluation
-settings (paired, `paired.aligned_outcomes`), or the comparison is refused, naming the setting and
-both values; `--across camera` compares across a setting on purpose (the report says so);
+Every result must record its evaluation settings and have run the same tasks on the same layout
+seeds with the same ones (paired, `paired.aligned_outcomes`), by the same code and torch build, and
+two policies of one latent variant must read the same LAM; no policy may be given twice
+(`paired.check_comparable`). Otherwise the comparison is refused, naming both files, the field and
+both values; `--across camera` (or `code`, `torch`, `lam`) compares across one on purpose (the
+report says so);
 `--tasks a,b` compares over those tasks only (each result must have run them). Reported:
 - per name: the per-task success averaged over its seeds, and the seen / unseen mean with a
   Student-t 95% interval over seeds (none with one seed);
@@ -32,7 +35,7 @@ import numpy as np
 
 from unilact.config import policy_head_line
 from unilact.errors import UnilactError
-from unilact.eval.paired import aligned_outcomes
+from unilact.eval.paired import COMPARED_SETTINGS, aligned_outcomes, check_comparable, provenance_field
 from unilact.eval.study_stats import (
     COVERS,
     detectable_difference,
@@ -66,7 +69,7 @@ def load_result(path: str | Path) -> dict:
         if not isinstance(t, dict) or not isinstance(t.get("per_episode"), list) or "seen" not in t:
             raise UnilactError(f"{file}: tasks.{name} has no 'per_episode' list or 'seen' flag; "
                                "it cannot be paired (re-run `unilact eval`)")  # fmt: skip
-    return result
+    return {**result, "file": str(file)}  # what a refusal names (`paired.check_comparable`)
 
 
 def parse_spec(spec: str) -> tuple[str, list[str]]:
@@ -109,14 +112,16 @@ def load_groups(specs: list[str], tasks: list[str] | None = None) -> tuple[dict[
 
 
 def _check_paired(groups: dict[str, list[dict]], files: dict[str, list[str]], across: tuple[str, ...] = ()) -> None:
-    ref_name = next(iter(groups))
-    ref = groups[ref_name][0]
-    for name, results in groups.items():
-        for r, f in zip(results, files[name], strict=True):
-            try:
-                aligned_outcomes(ref, r, across=across)
-            except UnilactError as e:
-                raise UnilactError(f"compare: {f} ({name}) and {files[ref_name][0]} ({ref_name}) are {e}") from None
+    """Every two results of the call comparable (`paired.check_comparable`) and paired (`aligned_outcomes`)."""
+    named = [{**r, "file": f"{f} ({name})"} for name, results in groups.items()
+             for r, f in zip(results, files[name], strict=True)]  # fmt: skip
+    settings = tuple(k for k in across if k in COMPARED_SETTINGS)
+    for a, b in itertools.combinations(named, 2):
+        try:
+            check_comparable(a, b, across)
+            aligned_outcomes(a, b, across=settings)
+        except UnilactError as e:
+            raise UnilactError(f"compare: {e}") from None
 
 
 def compare_results(groups: dict[str, list[dict]], files: dict[str, list[str]] | None = None,
@@ -125,6 +130,7 @@ def compare_results(groups: dict[str, list[dict]], files: dict[str, list[str]] |
     evaluation settings the results differ in on purpose (e.g. `camera`; `paired.check_same_settings`)."""
     files = files or {n: [f"{n}[{i}]" for i in range(len(rs))] for n, rs in groups.items()}
     _check_paired(groups, files, across)
+    settings_across = tuple(k for k in across if k in COMPARED_SETTINGS)
     ref = next(iter(groups.values()))[0]
     tasks = list(ref["tasks"])
     seen = {t: bool(ref["tasks"][t]["seen"]) for t in tasks}
@@ -144,8 +150,8 @@ def compare_results(groups: dict[str, list[dict]], files: dict[str, list[str]] |
     pairs, family = [], list(groups.values())  # the seed variance is pooled over every variant of the call
     for a, b in itertools.combinations(groups, 2):
         for split in SPLITS:
-            d = seed_difference(groups[a], groups[b], seen=split == "seen", n_boot=n_boot, seed=seed, across=across,
-                                family=family)  # fmt: skip
+            d = seed_difference(groups[a], groups[b], seen=split == "seen", n_boot=n_boot, seed=seed,
+                                across=settings_across, family=family)  # fmt: skip
             if d is not None:
                 pairs.append({"a": a, "b": b, "split": split, "diff": d["diff"], "ci95": [d["lo"], d["hi"]],
                               "differs": d["differs"], "seeds_a": d["seeds_a"], "seeds_b": d["seeds_b"],
@@ -165,7 +171,8 @@ def compare_results(groups: dict[str, list[dict]], files: dict[str, list[str]] |
     if sigma is not None:
         used = max(sigma, sigma_eval or 0.0)
         spread.update(mdd=detectable_difference(used, seeds), seeds_for_10_points=seeds_needed(used, 0.10))
-    values = {k: sorted({repr((r.get("settings") or {}).get(k)) for rs in groups.values() for r in rs}) for k in across}
+    values = {k: sorted({repr((r.get("settings") or {}).get(k) if k in COMPARED_SETTINGS else provenance_field(r, k))
+                         for rs in groups.values() for r in rs}) for k in across}  # fmt: skip
     return {"units": "success fractions in [0, 1]; ci95 = [lo, hi]", "tasks": tasks, "seen": seen, "across": values,
             "variants": variants, "pairs": pairs, "seed_spread": spread, "n_boot": n_boot, "boot_seed": seed}  # fmt: skip
 
@@ -223,7 +230,8 @@ def compare_markdown(s: dict) -> str:
         )
     lines += ["", *head_lines(s)]
     for key, values in (s.get("across") or {}).items():
-        lines += ["", f"Compared across settings.{key} ({', '.join(values)}): the results were evaluated with "
+        field = f"settings.{key}" if key in COMPARED_SETTINGS else key
+        lines += ["", f"Compared across {field} ({', '.join(values)}): the results were evaluated with "
                   "different values of it on purpose, so each difference includes that change."]  # fmt: skip
     eps = sorted({e for v in s["variants"].values() for e in v["episodes_per_task"]})
     lines += ["", f"Episodes per task: {', '.join(map(str, eps))}. {' / '.join(splits).capitalize()}: mean over "

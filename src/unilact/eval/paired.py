@@ -67,8 +67,14 @@ def episode_outcomes(result: dict, seen: bool | None = None) -> tuple[list[str],
 
 
 # Evaluation settings two results must share to be compared (eval.json `settings`): the layouts'
-# base seed, episodes per task, step limit, re-planning, camera, resolution, instructions, decoding.
-COMPARED_SETTINGS = ("seed", "episodes", "max_steps", "execute", "camera", "resolution", "instructions", "decode")
+# base seed and seed stream, episodes per task, step limit, re-planning, envs in lockstep (one
+# batched policy call: other numerics), camera, resolution, instructions, decoding.
+COMPARED_SETTINGS = ("seed", "seed_stream", "episodes", "max_steps", "execute", "num_envs", "camera", "resolution",
+                     "instructions", "decode")  # fmt: skip
+# What else `unilact compare` checks two results share (`check_comparable`), by the name `across` takes:
+# the code that evaluated (commit and uncommitted changes), the torch build, and the LAM of two
+# policies of one latent variant (policies of different variants have different LAMs by design).
+PROVENANCE = ("code", "torch", "lam")
 
 
 def check_same_settings(a: dict, b: dict, across: tuple[str, ...] = ()) -> None:
@@ -81,16 +87,78 @@ def check_same_settings(a: dict, b: dict, across: tuple[str, ...] = ()) -> None:
     _check_settings(a, b, across)
 
 
-def _check_settings(a: dict, b: dict, across: tuple[str, ...]) -> None:
+def _check_settings(a: dict, b: dict, across: tuple[str, ...], strict: bool = False) -> None:
     """`check_same_settings` itself. Re-planning is compared as asked (`execute_setting`; None = every action of
-    the chunk, whatever a policy's chunk), where both recorded it, else as executed."""
+    the chunk, whatever a policy's chunk), where both recorded it, else as executed. `strict`: a
+    setting one of them lacks is refused too (`check_comparable`)."""
     sa, sb = a.get("settings") or {}, b.get("settings") or {}
     for key in (k for k in COMPARED_SETTINGS if k not in across):
         if key == "execute" and "execute_setting" in sa and "execute_setting" in sb:
             key = "execute_setting"
+        if strict and (key in sa) != (key in sb):
+            lacks = _file(b if key in sa else a, "one of them")
+            raise UnilactError(f"{_pair(a, b)}not paired: {lacks} does not record settings.{key} (written before "
+                               "evaluations recorded it), so it cannot be checked to match; re-run its evaluation")  # fmt: skip
         if key in sa and key in sb and sa[key] != sb[key]:
-            raise UnilactError(f"not paired: they were evaluated with other settings (settings.{key}: "
+            raise UnilactError(f"{_pair(a, b)}not paired: they were evaluated with other settings (settings.{key}: "
                                f"{sa[key]!r} vs {sb[key]!r})")  # fmt: skip
+
+
+def _file(result: dict, default: str = "") -> str:
+    """The eval.json a result was read from (`compare.load_result` records it), else `default`."""
+    return result.get("file") or default
+
+
+def _pair(a: dict, b: dict) -> str:
+    """`A and B: ` naming the files two results were read from, "" when neither names one."""
+    fa, fb = _file(a), _file(b)
+    return f"{fa or 'a result'} and {fb or 'a result'}: " if fa or fb else ""
+
+
+def provenance_field(result: dict, key: str):
+    """The PROVENANCE field `key` of an eval.json result (None: not recorded)."""
+    if key == "code":
+        code = result.get("code")
+        return None if not code else (code.get("commit"), code.get("dirty"))
+    if key == "torch":
+        return result.get("torch")
+    lam = (result.get("policy") or {}).get("lam")
+    return lam.get("sha256") if lam else None
+
+
+def check_comparable(a: dict, b: dict, across: tuple[str, ...] = ()) -> None:
+    """Everything `unilact compare` requires of two eval.json results before pairing them, each
+    refusal a `UnilactError` naming both files (their `file`) and the field: both record `settings`,
+    each of COMPARED_SETTINGS in both and equal (`check_same_settings`); they are not one policy
+    (policy.sha256); the same code (commit and uncommitted changes) and torch build evaluated them,
+    where either records it; two policies of one latent variant read the same LAM (policy.lam.sha256).
+    `across`: settings or PROVENANCE fields the comparison is made across on purpose."""
+    for key in across:
+        if key not in COMPARED_SETTINGS + PROVENANCE:
+            raise UnilactError(f"across={key!r} is not a field compared ({', '.join(COMPARED_SETTINGS + PROVENANCE)})")
+    for r, other in ((a, b), (b, a)):
+        if not r.get("settings"):
+            raise UnilactError(f"{_pair(a, b)}not paired: {_file(r, 'one of them')} records no `settings` (written "
+                               f"before evaluations recorded them), so it cannot be checked to pair with "
+                               f"{_file(other, 'the other')}; re-run its evaluation")  # fmt: skip
+    _check_settings(a, b, tuple(k for k in across if k in COMPARED_SETTINGS), strict=True)
+    pa, pb = a.get("policy") or {}, b.get("policy") or {}
+    if pa.get("sha256") and pa.get("sha256") == pb.get("sha256"):
+        raise UnilactError(f"{_pair(a, b)}the same policy twice (policy.sha256 {pa['sha256'][:12]}…): another "
+                           "seed of a variant is another trained policy")  # fmt: skip
+    keys = [k for k in PROVENANCE if k not in across and (k != "lam" or pa.get("variant") == pb.get("variant"))]
+    for key in keys:
+        va, vb = provenance_field(a, key), provenance_field(b, key)
+        if va is None and vb is None:
+            continue
+        field = {"code": "code (commit, uncommitted changes)", "torch": "torch", "lam": "policy.lam.sha256"}[key]
+        if va is None or vb is None:
+            lacks = _file(a if va is None else b, "one of them")
+            raise UnilactError(f"{_pair(a, b)}not paired: {lacks} does not record {field}; pass --across {key} to "
+                               "compare them anyway")  # fmt: skip
+        if va != vb:
+            raise UnilactError(f"{_pair(a, b)}not paired: {field} differs ({va!r} vs {vb!r}); pass --across {key} to "
+                               "compare across it on purpose")  # fmt: skip
 
 
 def aligned_outcomes(a: dict, b: dict, seen: bool | None = None,
@@ -103,12 +171,12 @@ def aligned_outcomes(a: dict, b: dict, seen: bool | None = None,
     tasks_a, out_a, seeds_a = episode_outcomes(a, seen)
     tasks_b, out_b, seeds_b = episode_outcomes(b, seen)
     if sorted(tasks_a) != sorted(tasks_b):
-        raise UnilactError(f"not paired: tasks {tasks_a} vs {tasks_b}")
+        raise UnilactError(f"{_pair(a, b)}not paired: tasks {tasks_a} vs {tasks_b}")
     order = [tasks_b.index(t) for t in tasks_a]  # pair by task name, whatever order each run listed them in
     out_b, seeds_b = [out_b[i] for i in order], [seeds_b[i] for i in order]
     for task, sa, sb in zip(tasks_a, seeds_a, seeds_b, strict=True):
         if sa != sb:
-            raise UnilactError(f"not paired: {task} ran on other layouts ({len(sa)} episodes, seeds {sa[:3]}... "
+            raise UnilactError(f"{_pair(a, b)}not paired: {task} ran on other layouts ({len(sa)} episodes, seeds {sa[:3]}... "
                                f"vs {len(sb)} episodes, seeds {sb[:3]}...)")  # fmt: skip
     return tasks_a, out_a, out_b
 

@@ -3,7 +3,8 @@
     record = provenance(policy)   # {"policy": {...}, "code": {...}, "torch": "2.13.0", "cpu": "...", "torch_threads": 2}
 
 - `policy`: the run directory, the sha256 of its model.safetensors (the weights, whatever the
-  path), its variant (the LAM mode of its latents, or `none`), the preset it was trained with,
+  path), its LAM's (path and sha256), its variant (the LAM mode of its latents, or `none`), the
+  preset it was trained with,
   its training seed and the run it was initialised from; None for an acting object that is not a
   trained `unilact.policy.Policy`;
 - `code`: the git commit of the source that ran the evaluation and whether tracked files differed
@@ -34,8 +35,9 @@ def file_sha256(path: Path) -> str:
 
 
 def policy_record(run: str | Path) -> dict:
-    """{path, sha256, variant, preset, seed, init, stage, step, head} of a trained policy's run
-    directory (`head`: its action-head settings, `config.HEAD_KEYS`).
+    """{path, sha256, variant, preset, seed, init, stage, step, head, lam} of a trained policy's run
+    directory (`head`: its action-head settings, `config.HEAD_KEYS`; `lam`: the path and weights'
+    sha256 of the LAM its latents come from, None without one).
     The preset and seed come from its config.json, or for a run that predates them there, its
     config.yaml (the seed; the preset is then None)."""
     run = Path(run).resolve()
@@ -47,9 +49,12 @@ def policy_record(run: str | Path) -> dict:
         seed = (resolved.get(meta.get("stage") or "finetune") or {}).get("seed")
     latent = meta.get("latent")
     head = {k: v for k, v in (meta.get("policy") or {}).items() if k in HEAD_KEYS}
+    lam = Path(meta["lam"]) / "model.safetensors" if meta.get("lam") else None
+    lam = {"path": meta["lam"], "sha256": file_sha256(lam) if lam.is_file() else None} if lam else None
     return {"path": str(run), "sha256": file_sha256(run / "model.safetensors"),
             "variant": latent["mode"] if latent else "none", "preset": preset, "seed": seed,
-            "init": meta.get("init"), "stage": meta.get("stage"), "step": meta.get("step"), "head": head}  # fmt: skip
+            "init": meta.get("init"), "stage": meta.get("stage"), "step": meta.get("step"), "head": head,
+            "lam": lam}  # fmt: skip
 
 
 def code_record() -> dict:
