@@ -37,10 +37,11 @@ def run_episode(broker, env, seed: int, instruction: str, max_steps: int, image_
     return False, max_steps
 
 
-def run(client, task: str, episodes: int, max_steps: int = 250, seed: int = 0, camera: str = "workspace",
-        resolution: int = 128, actions_per_query: int | None = None, instructions: str = "train",
+def run(client, task: str, episodes: int, max_steps: int = 250, seed: int = 0, camera: str | None = None,
+        resolution: int | None = None, actions_per_query: int | None = None, instructions: str = "train",
         env_cls=None) -> list[dict]:  # fmt: skip
-    """`episodes` episodes of `task` through `client` -> [{"episode", "seed", "success", "steps"}, ...]."""
+    """`episodes` episodes of `task` through `client` -> [{"episode", "seed", "success", "steps"}, ...].
+    `camera` / `resolution` None: the camera the served policy was trained on (its metadata's `camera`)."""
     from unilact.eval.rollout import episode_instruction, eval_seed
     from unilact.serve.client import ActionChunkBroker
     from unilact.sim.metaworld import TaskEnv
@@ -48,6 +49,7 @@ def run(client, task: str, episodes: int, max_steps: int = 250, seed: int = 0, c
     broker = ActionChunkBroker(client, actions_per_query)
     image_key = client.metadata.get("image_key", "observation/image")
     prompt_key = client.metadata.get("prompt_key", "prompt")
+    camera, resolution = frames_camera(client.metadata, camera, resolution)
     env = (env_cls or TaskEnv)(task, camera, resolution)
     results = []
     try:
@@ -61,6 +63,20 @@ def run(client, task: str, episodes: int, max_steps: int = 250, seed: int = 0, c
     return results
 
 
+def frames_camera(metadata: dict, camera: str | None, resolution: int | None) -> tuple[str, int]:
+    """(camera, resolution) to render: those asked for, else the served policy's training camera.
+    A camera other than the policy's is named; a policy that records none needs them given."""
+    trained = metadata.get("camera")
+    if trained is None and (camera is None or resolution is None):
+        raise SystemExit("the served policy records no camera (trained before it was recorded, or not by "
+                         "`unilact collect` data); pass --camera and --resolution")  # fmt: skip
+    camera, resolution = camera or trained["name"], resolution or trained["resolution"]
+    if trained and (camera, resolution) != (trained["name"], trained["resolution"]):
+        print(f"note: the policy was trained on {trained['name']} frames at {trained['resolution']} px; this loop "
+              f"renders {camera} at {resolution} px")  # fmt: skip
+    return camera, resolution
+
+
 def main(argv: list[str] | None = None) -> None:
     head, _, usage = __doc__.partition("\n\n")
     p = argparse.ArgumentParser(description=head, formatter_class=argparse.RawDescriptionHelpFormatter, epilog=usage)
@@ -72,7 +88,9 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--episodes", type=int, default=5)
     p.add_argument("--max-steps", type=int, default=250)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--resolution", type=int, default=128, help="camera frame size (the server resizes)")
+    p.add_argument("--camera", default=None, help="Meta-World camera (default: the policy's training camera)")
+    p.add_argument("--resolution", type=int, default=None,
+                   help="camera frame size (default: the policy's training camera's; the server resizes)")
     p.add_argument("--actions-per-query", type=int, default=None, help="actions executed per chunk (default: all)")
     p.add_argument("--compare", action="store_true", help="with --policy: also run in-process `evaluate`")
     args = p.parse_args(argv)
@@ -90,8 +108,9 @@ def main(argv: list[str] | None = None) -> None:
     try:
         with PolicyClient(args.host, args.port, args.api_key, wait_s=30.0) as client:
             print(f"connected to ws://{args.host}:{args.port}: {client.metadata}")
-            results = run(client, args.task, args.episodes, args.max_steps, args.seed,
-                          resolution=args.resolution, actions_per_query=args.actions_per_query)  # fmt: skip
+            camera, resolution = frames_camera(client.metadata, args.camera, args.resolution)
+            results = run(client, args.task, args.episodes, args.max_steps, args.seed, camera=camera,
+                          resolution=resolution, actions_per_query=args.actions_per_query)  # fmt: skip
         for r in results:
             print(f"episode {r['episode']} (seed {r['seed']}): {'success' if r['success'] else 'failure'} "
                   f"after {r['steps']} steps")  # fmt: skip
@@ -101,8 +120,8 @@ def main(argv: list[str] | None = None) -> None:
 
             with tempfile.TemporaryDirectory() as out:
                 res = evaluate(policy, [args.task], out, args.episodes, max_steps=args.max_steps, seed=args.seed,
-                               execute=args.actions_per_query, videos_per_task=0, resolution=args.resolution,
-                               progress=False)  # fmt: skip
+                               execute=args.actions_per_query, videos_per_task=0, camera=camera,
+                               resolution=resolution, progress=False)  # fmt: skip
             task = res["tasks"][args.task]
             same = [(e["success"], e["steps"]) for e in task["per_episode"]] == [
                 (r["success"], r["steps"]) for r in results]  # fmt: skip

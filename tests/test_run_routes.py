@@ -70,3 +70,39 @@ def test_held_out_checks_know_a_dataset_by_its_content_wherever_it_lies(tmp_path
             check_held_out_unseen([2, 3], lam, None, copy)
     (lam / "config.json").write_text(json.dumps({"dataset": str(other), "train_episodes": [0, 1, 2, 3]}))
     check_held_out_unseen([2, 3], lam, None, copy)  # another dataset: its episode numbers are other episodes
+
+
+def test_the_policy_carries_its_training_camera_to_evaluate_the_server_and_the_robot_loop(data_and_lam, text_dir,
+                                                                                          tmp_path):  # fmt: skip
+    """Its config.json records the camera of its frames; `evaluate`, the server's metadata and
+    examples/robot_loop.py use it by default, and a camera other than it is named."""
+    import importlib.util
+    import json
+    import shutil
+    from pathlib import Path
+
+    from unilact.eval.rollout import evaluate
+    from unilact.policy import Policy
+    from unilact.serve.server import policy_metadata
+    from unilact.train.stage3 import finetune
+
+    dataset, _ = data_and_lam
+    data = Path(shutil.copytree(dataset, tmp_path / "data"))
+    (data / "meta" / "unilact.json").write_text(json.dumps({"collect": {"camera": "near", "resolution": 48}}))
+    run = finetune(data, tmp_path / "ft", stage_cfg(text_dir, steps=1), progress=False)
+    assert json.loads((run / "config.json").read_text())["camera"] == {"name": "near", "resolution": 48}
+    policy = Policy.from_pretrained(run)
+    result = evaluate(policy, ["reach-v3"], tmp_path / "eval", episodes=1, max_steps=2, videos_per_task=0,
+                      progress=False)  # fmt: skip
+    s = result["settings"]
+    assert (s["camera"], s["resolution"], s["policy_camera"]) == ("near", 48, {"name": "near", "resolution": 48})
+    metadata = policy_metadata(policy, "observation/image", "prompt", None)
+    assert metadata["camera"] == {"name": "near", "resolution": 48}
+    root = Path(__file__).resolve().parents[1]
+    spec = importlib.util.spec_from_file_location("robot_loop", root / "examples" / "robot_loop.py")
+    loop = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(loop)
+    assert loop.frames_camera(metadata, None, None) == ("near", 48)
+    assert loop.frames_camera(metadata, "workspace", 128) == ("workspace", 128)  # asked for: named, not refused
+    with pytest.raises(SystemExit, match="records no camera"):
+        loop.frames_camera({"camera": None}, None, None)

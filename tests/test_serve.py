@@ -487,7 +487,8 @@ def test_loopback_robot_loop_matches_in_process_eval(monkeypatch, tmp_path):
     try:
         with PolicyClient("127.0.0.1", port) as client:
             remote = per_episode(evaluate(RemotePolicy(client), ["reach-v3"], tmp_path / "remote", **EVAL))
-            loop = load_example().run(client, "reach-v3", 2, 45, 0, resolution=32, env_cls=RecordingEnv)
+            loop = load_example().run(client, "reach-v3", 2, 45, 0, camera="workspace", resolution=32,
+                                      env_cls=RecordingEnv)  # the double records no camera: named here
     finally:
         server.stop()
     assert remote == here and [(r["success"], r["steps"]) for r in loop] == here

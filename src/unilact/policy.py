@@ -22,13 +22,34 @@ from unilact.data.cache import resize_rgb
 from unilact.errors import UnilactError
 
 
+def training_camera(dataset: str | Path) -> dict | None:
+    """{"name", "resolution"} of the camera a `unilact collect` dataset was rendered from (its
+    meta/unilact.json), None for a dataset that does not record one."""
+    import json
+
+    meta = Path(dataset) / "meta" / "unilact.json"
+    collect = json.loads(meta.read_text()).get("collect", {}) if meta.is_file() else {}
+    if collect.get("camera") is None or collect.get("resolution") is None:
+        return None
+    return {"name": collect["camera"], "resolution": int(collect["resolution"])}
+
+
+def policy_camera(meta: dict) -> dict | None:
+    """The camera of a policy's training frames: its config.json's `camera`, or for a policy trained
+    before it was recorded, that of its dataset when still there (`training_camera`); else None."""
+    if meta.get("camera"):
+        return meta["camera"]
+    return training_camera(meta["dataset"]) if meta.get("dataset") else None
+
+
 class Policy:
     def __init__(self, model, meta: dict, device: str | torch.device = "cpu", decode: bool | None = None,
                  run: str | Path | None = None):  # fmt: skip
         self.model = model.to(device).eval()
         self.meta, self.device = meta, torch.device(device)
         self.run = Path(run).resolve() if run is not None else None  # the run directory it was loaded from
-        self.resolution = int(meta["resolution"])
+        self.resolution = int(meta["resolution"])  # of the training cache: every frame is resized to it
+        self.camera = policy_camera(meta)  # {"name", "resolution"} its training frames were rendered from
         self.decode = (model.latent is not None) if decode is None else decode
         self.chunk, self.action_dim = model.chunk, model.action_dim
 

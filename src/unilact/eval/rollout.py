@@ -15,6 +15,7 @@ one task run in lockstep and the policy is called once per re-plan on the whole 
 
 from __future__ import annotations
 
+import logging
 import math
 import time
 import zlib
@@ -33,6 +34,8 @@ from unilact.eval.provenance import provenance
 from unilact.eval.study_stats import mean_rate
 from unilact.sim import instructions as paraphrases
 from unilact.sim.metaworld import FPS, TaskEnv, check_camera, resolve_tasks
+
+log = logging.getLogger(__name__)
 
 ACTION_DIM = 4
 EVAL_TAG = 1  # `layout_seed` (collection) hashes tag 0 into its seed sequence
@@ -246,8 +249,8 @@ def evaluate(
     seed: int = 0,
     num_envs: int = 1,
     videos_per_task: int = 2,
-    camera: str = "workspace",
-    resolution: int = 128,
+    camera: str | None = None,
+    resolution: int | None = None,
     instructions: str = "train",
     progress: bool = True,
 ) -> dict:
@@ -255,7 +258,16 @@ def evaluate(
 
     `seen_tasks`: the tasks with action-labelled training demos (None: every task counts as seen).
     `execute`: actions run from each chunk before re-planning (None: the whole chunk).
-    `instructions`: "train" (first training paraphrase) or "held_out" (held-out paraphrases, cycled)."""
+    `instructions`: "train" (first training paraphrase) or "held_out" (held-out paraphrases, cycled).
+    `camera` / `resolution`: what renders the frames; None = the camera of the policy's training
+    frames (`policy.camera`), or `workspace` at 128 px for an acting object that records none. Another
+    camera than the policy's is evaluated on purpose only: it is logged, and eval.json names both."""
+    trained = getattr(policy, "camera", None)
+    camera = camera or (trained["name"] if trained else "workspace")
+    resolution = resolution or (trained["resolution"] if trained else 128)
+    if trained and (camera, resolution) != (trained["name"], trained["resolution"]):
+        log.warning("evaluate: the policy was trained on %s frames at %d px, evaluated on %s at %d px", trained["name"],
+                    trained["resolution"], camera, resolution)  # fmt: skip
     _check_args(episodes, max_steps, execute, num_envs, videos_per_task, camera, resolution, instructions)
     tasks = resolve_tasks(tasks)
     seen = set(tasks) if seen_tasks is None else set(resolve_tasks(seen_tasks))
@@ -287,7 +299,7 @@ def evaluate(
     result["settings"] = {
         "episodes": episodes, "max_steps": max_steps, "execute": counters.execute, "execute_setting": execute, "seed": seed,
         "seed_stream": f"eval_seed (SeedSequence tag {EVAL_TAG}; collection uses tag 0)", "num_envs": num_envs,
-        "camera": camera, "resolution": resolution, "instructions": instructions,
+        "camera": camera, "resolution": resolution, "policy_camera": trained, "instructions": instructions,
         "decode": getattr(policy, "decode", None),  # None: an acting object without the choice
     }  # fmt: skip
     result.update(provenance(policy))

@@ -121,6 +121,9 @@ def policy_metadata(policy, image_key: str, prompt_key: str, max_message_bytes: 
         "image_format": "HxWx3 uint8 RGB (any size; resized to `resolution`)",
         "prompt_key": prompt_key,
         "resolution": meta.get("resolution"),
+        # the camera its training frames came from ({"name", "resolution"}, None: not recorded): a robot
+        # client renders or crops to match, as examples/robot_loop.py does by default
+        "camera": getattr(policy, "camera", None),
         "lam_mode": latent.get("mode"),
         "latent_queries": latent.get("queries"),
         "decode_latents": getattr(policy, "decode", None),

@@ -18,6 +18,7 @@ from unilact.config import Config, DataConfig, PolicyConfig, require_same
 from unilact.data.cache import FrameCache, build_cache, content_fingerprint, default_cache_dir
 from unilact.data.windows import PolicyWindows, cap_demos, keep_tasks, split_episodes
 from unilact.errors import ConfigError, UnilactError
+from unilact.policy import training_camera
 from unilact.models.policy import LATENT_INPUTS, MULTI, TARGET_CODE, LatentSpec, UniLACT
 from unilact.train.loop import collate, is_main, prepare_run_dir, setup_distributed, to_device, train
 
@@ -282,6 +283,7 @@ def pretrain(lam_run: str | Path, dataset: str | Path, out: str | Path, cfg: Con
         prepare_run_dir(out, cfg, ("policy", "pretrain", "data"))
     meta = {"stage": "pretrain", "lam": str(Path(lam_run).resolve()), "label_set": label_set,
             "dataset": str(Path(dataset).resolve()), "dataset_fingerprint": content_fingerprint(dataset),
+            "camera": training_camera(dataset),
             "data": dataclasses.asdict(cfg.data), "resolution": cache.resolution,
             "train_episodes": train_eps, "val_episodes": val_eps, "preset": cfg.preset, "seed": cfg.pretrain.seed}  # fmt: skip
 

@@ -26,6 +26,7 @@ from unilact.config import Config, PolicyConfig, require_same
 from unilact.data.cache import build_cache, content_fingerprint
 from unilact.data.windows import demos_per_task
 from unilact.errors import ConfigError, UnilactError
+from unilact.policy import training_camera
 from unilact.models.policy import ACTION_HEAD, TARGET_CODE, LatentSpec, UniLACT
 from unilact.train.loop import collate, is_main, prepare_run_dir, to_device, train
 from unilact.train.stage2 import (
@@ -201,6 +202,7 @@ def finetune(dataset: str | Path, out: str | Path, cfg: Config, init: str | Path
     meta = {"stage": "finetune", "lam": str(Path(lam_run).resolve()) if lam_run else None, "label_set": label_set,
             "init": str(Path(init).resolve()) if init else None, "dataset": str(Path(dataset).resolve()),
             "dataset_fingerprint": content_fingerprint(dataset),
+            "camera": training_camera(dataset),
             "data": dataclasses.asdict(cfg.data), "resolution": cache.resolution,
             "train_episodes": train_eps, "val_episodes": val_eps, "train_samples": len(train_set),
             "demos_per_task_cap": cfg.finetune.demos_per_task, "demos_per_task": demos_per_task(cache, train_eps),
