@@ -231,6 +231,9 @@ class LAMConfig:
             or `rotation` (vector-quantize-pytorch's own default, the rotation trick of Fifty et al.
             2024, which rotates z~ onto its code so the gradient also carries the angle between
             them). Measured against each other in docs/stage1.md.
+    Reconstruction loss:
+        changed_weight: extra weight of the pixels that change between o_t and o_{t+H} in the
+            decoders' MSE (0 = the paper's plain MSE; `models/unilarn.py:recon_loss`).
     """
 
     mode: str = "unilarn"
@@ -261,6 +264,7 @@ class LAMConfig:
     vq_diversity: float | None = None
     commitment: float = 0.25
     vq_estimator: str = "ste"
+    changed_weight: float = 0.0
 
     def __post_init__(self):
         if self.mode not in LAM_MODES:
@@ -278,6 +282,8 @@ class LAMConfig:
                            (self.fdm_width, self.fdm_heads, "fdm_width")):  # fmt: skip
             if w % h:
                 raise ConfigError(f"lam.{name}={w} is not divisible by its heads={h}")
+        if self.changed_weight < 0:
+            raise ConfigError(f"lam.changed_weight={self.changed_weight} must be >= 0")
         if not 0 <= self.vq_dead_code_ratio < 1 or not 0 < self.vq_decay < 1:
             raise ConfigError(
                 f"lam.vq_dead_code_ratio={self.vq_dead_code_ratio} must be in [0, 1) and vq_decay={self.vq_decay} in (0, 1)"

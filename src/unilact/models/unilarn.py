@@ -134,6 +134,22 @@ def pair_inputs(batch: dict, modalities) -> tuple[dict, dict]:
     return o_t, o_h
 
 
+CHANGED = 0.02  # a pixel changes between o_t and o_{t+H} when a channel moves by more than this
+
+
+def changed_mask(o_t: torch.Tensor, o_h: torch.Tensor) -> torch.Tensor:
+    """(B, C, S, S) frames -> (B, 1, S, S) float: 1 where any channel moves by more than CHANGED."""
+    return ((o_h - o_t).abs() > CHANGED).any(dim=1, keepdim=True).float()
+
+
+def recon_loss(pred: torch.Tensor, target: torch.Tensor, o_t: torch.Tensor, changed_weight: float) -> torch.Tensor:
+    """MSE with the pixels that change between o_t and o_{t+H} weighted 1 + changed_weight (the rest
+    1), normalised by the total weight: the arm is a few percent of a frame, and a plain MSE is
+    dominated by the background that the decoder copies from o_t."""
+    w = 1.0 + changed_weight * changed_mask(o_t, target)
+    return (((pred - target) ** 2).mean(dim=1, keepdim=True) * w).sum() / w.sum()
+
+
 class UniLARN(nn.Module):
     """The stage-1 model in any of its modes; `forward` returns losses, reconstructions and codes."""
 
@@ -207,9 +223,11 @@ class UniLARN(nn.Module):
         loss = vq_loss
         for m in self.modalities:
             pred = self.fdm[m](o_t[m], cond[m])
+            target = resize(o_h[m], self.cfg.image_size)
             out["recon"][m] = pred
-            out["mse"][m] = F.mse_loss(pred, resize(o_h[m], self.cfg.image_size))
-            loss = loss + out["mse"][m]
+            out["mse"][m] = F.mse_loss(pred, target)
+            loss = loss + (recon_loss(pred, target, resize(o_t[m], self.cfg.image_size), self.cfg.changed_weight)
+                           if self.cfg.changed_weight else out["mse"][m])  # fmt: skip
         out["loss"] = loss
         return out
 

@@ -92,15 +92,7 @@ def train_lam(
     torch.manual_seed(cfg.lam_train.seed)
     model = UniLARN(cfg.lam, distributed=world > 1)
     features = lam_features(cache, model, cfg, progress)
-    train_set = PairWindows(cache, h, episodes=train_eps, shift=0 if features else cfg.data.augment_shift,
-                            seed=cfg.lam_train.seed, invalid_fill=cfg.data.depth_invalid_fill,
-                            features=features)  # fmt: skip
-    val_set = PairWindows(cache, h, episodes=val_eps or train_eps, invalid_fill=cfg.data.depth_invalid_fill,
-                          features=features)  # fmt: skip
-    if len(val_set) == 0:  # every held-out episode is shorter than H: evaluate as if none were held out
-        log.warning("the held-out episodes %s have no (o_t, o_t+H) pairs at H=%d; stage 1 evaluates on training pairs",
-                    val_eps, h)  # fmt: skip
-        val_set = PairWindows(cache, h, episodes=train_eps, invalid_fill=cfg.data.depth_invalid_fill, features=features)
+    train_set, val_set = pair_sets(cache, h, train_eps, val_eps, cfg.data, features, cfg.lam_train.seed)
     if len(train_set) == 0:
         raise UnilactError(f"{dataset}: no (o_t, o_t+H) pairs with H={h}; episodes are too short")
     meta = {"frame_offset": h, "fps": cache.fps, "dataset": str(Path(dataset).resolve()),
@@ -116,9 +108,54 @@ def train_lam(
           on_save=lambda m, step: save_lam(m, out, {**meta, "step": step}), progress=progress,
           stop_after=stop_after)  # fmt: skip
     if is_main() and stop_after is None:
-        write_lam_report(model.eval(), out, train_set, val_set, eval_idx, meta,
+        probe_set = pair_sets(cache, h, train_eps, val_eps, cfg.data, features, cfg.lam_train.seed, augment=False)[0]
+        write_lam_report(model.eval(), out, probe_set, val_set, eval_idx, meta,
                          probe_max=min(PROBE_MAX, 8 * cfg.lam_train.eval_samples))  # fmt: skip
     return out
+
+
+def pair_sets(cache: FrameCache, h: int, train_eps: list, val_eps: list, data: DataConfig, features: dict | None,
+              seed: int, augment: bool = True) -> tuple[PairWindows, PairWindows]:  # fmt: skip
+    """(training, held-out) (o_t, o_t+H) windows; the training ones random-shifted (`data.augment_shift`)
+    when `augment` and no frozen features are read; the held-out ones fall back to the training
+    episodes when none is held out or every held-out episode is shorter than H."""
+    shift = data.augment_shift if augment and not features else 0
+    train_set = PairWindows(cache, h, episodes=train_eps, shift=shift, seed=seed,
+                            invalid_fill=data.depth_invalid_fill, features=features)  # fmt: skip
+    val_set = PairWindows(cache, h, episodes=val_eps or train_eps, invalid_fill=data.depth_invalid_fill,
+                          features=features)  # fmt: skip
+    if len(val_set) == 0:
+        log.warning("the held-out episodes %s have no (o_t, o_t+H) pairs at H=%d; stage 1 evaluates on training pairs",
+                    val_eps, h)  # fmt: skip
+        val_set = PairWindows(cache, h, episodes=train_eps, invalid_fill=data.depth_invalid_fill, features=features)
+    return train_set, val_set
+
+
+def report_lam(run: str | Path, progress: bool = True) -> Path:
+    """Rewrite a trained LAM's lam_report.md / lam_quality.json and plots from its weights, on the
+    dataset, episodes, H and evaluation pairs it trained with -> the report's path."""
+    run = Path(run)
+    model, meta = load_lam(run)
+    cfg = _run_config(run)
+    data = DataConfig(**meta["data"])
+    cache = build_cache(meta["dataset"], None, data, progress=progress)
+    features = lam_features(cache, model, cfg, progress)
+    train_set, val_set = pair_sets(cache, meta["frame_offset"], meta["train_episodes"], meta["val_episodes"], data,
+                                   features, meta["seed"], augment=False)  # fmt: skip
+    n = min(cfg.lam_train.eval_samples, len(val_set))
+    eval_idx = np.linspace(0, len(val_set) - 1, n).astype(int)
+    return write_lam_report(model, run, train_set, val_set, eval_idx, meta,
+                            probe_max=min(PROBE_MAX, 8 * cfg.lam_train.eval_samples))  # fmt: skip
+
+
+def _run_config(run: Path) -> Config:
+    """The Config a run directory was trained with (its config.yaml)."""
+    from unilact.config import load_config
+
+    path = run / "config.yaml"
+    if not path.is_file():
+        raise ConfigError(f"{path}: missing; `unilact lam-report` needs the run's own settings")
+    return load_config(path)
 
 
 def lam_features(cache: FrameCache, model: UniLARN, cfg: Config, progress: bool) -> dict | None:
