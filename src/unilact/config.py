@@ -51,6 +51,15 @@ class CollectConfig:
             [-1, 1]); the noisy action is the one executed and recorded.
         max_attempts: attempts (fresh layouts) per episode slot before giving it up.
         seed: base seed; every layout seed is derived from (seed, task, slot, attempt).
+    Action-free video (`video` episodes; demos stay the expert's):
+        video_behaviour: `expert` (the scripted expert, as the demos) or `play` (the expert with
+            play-like perturbations, `sim/play.py`: motions the current frame does not decide).
+        play_noise_std / play_noise_steps: std (action units) and correlation time (steps) of the
+            Ornstein-Uhlenbeck noise on the arm.
+        play_detour_rate / play_pause_rate: per-step chance of starting a detour to a random waypoint
+            within play_detour_m metres of the hand, or a pause; play_detour_steps: [min, max]
+            length of a detour (a pause lasts half as long); play_grip_switch: chance that a detour
+            sets the gripper open or closed at random (else the expert keeps it).
     Seen / unseen protocol:
         seen_tasks: tasks whose episodes may be action-labelled demos; all others are video only.
         demo_fraction: fraction of a seen task's episodes marked `demo` (the rest are `video`).
@@ -72,6 +81,14 @@ class CollectConfig:
     action_noise_std: float = 0.0
     max_attempts: int = 5
     seed: int = 0
+    video_behaviour: str = "expert"
+    play_noise_std: float = 0.1
+    play_noise_steps: int = 15
+    play_detour_rate: float = 0.015
+    play_pause_rate: float = 0.005
+    play_detour_m: float = 0.15
+    play_detour_steps: list[int] = field(default_factory=lambda: [6, 20])
+    play_grip_switch: float = 0.25
     seen_tasks: list[str] = field(default_factory=lambda: list(DEFAULT_SEEN_TASKS))
     demo_fraction: float = 0.5
     demo_fraction_by_task: dict[str, float] = field(default_factory=dict)
@@ -104,6 +121,17 @@ class CollectConfig:
         for key, value in fractions.items():
             if not 0.0 <= value <= 1.0:
                 raise ConfigError(f"collect.{key}={value} must be within [0, 1]")
+        if self.video_behaviour not in ("expert", "play"):
+            raise ConfigError(f"collect.video_behaviour={self.video_behaviour!r} must be 'expert' or 'play'")
+        lo_hi = self.play_detour_steps
+        if len(lo_hi) != 2 or not 1 <= lo_hi[0] <= lo_hi[1]:
+            raise ConfigError(f"collect.play_detour_steps={lo_hi} must be [min, max] with 1 <= min <= max")
+        rates = (self.play_noise_std, self.play_detour_rate, self.play_pause_rate, self.play_detour_m, self.play_grip_switch)
+        if min(rates) < 0 or self.play_detour_rate + self.play_pause_rate > 1 or self.play_noise_steps < 1:
+            raise ConfigError(
+                f"collect.play_noise_std, play_detour_rate, play_pause_rate, play_detour_m, play_grip_switch must be >= 0 (rates "
+                f"summing to <= 1) and play_noise_steps >= 1; got {rates} and {self.play_noise_steps}"
+            )
         if self.rgb_format not in ("video", "image"):
             raise ConfigError(f"collect.rgb_format={self.rgb_format!r} must be 'video' or 'image'")
         if not 0 <= self.video_crf <= 51:

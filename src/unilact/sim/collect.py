@@ -30,6 +30,7 @@ from unilact.data.lerobot_writer import Features, LeRobotWriter
 from unilact.errors import ConfigError
 from unilact.sim import instructions
 from unilact.sim.metaworld import FPS, check_camera, resolve_tasks
+from unilact.sim.play import Play
 
 log = logging.getLogger(__name__)
 
@@ -66,15 +67,24 @@ def layout_seed(seed: int, task: str, k: int, attempt: int) -> int:
     return int(ss.generate_state(1)[0])
 
 
-def record_attempt(env, cfg: CollectConfig, seed: int) -> tuple[dict, int | None]:
-    """Run the expert from a fresh layout -> (per-step arrays, step of first success or None)."""
+def behaviour(cfg: CollectConfig, role: str) -> str:
+    """What drives an episode of `role`: `expert` (every demo) or `cfg.video_behaviour` (video)."""
+    return cfg.video_behaviour if role == "video" else "expert"
+
+
+def record_attempt(env, cfg: CollectConfig, seed: int, how: str = "expert") -> tuple[dict, int | None]:
+    """Run the expert (`how="play"`: perturbed, `sim/play.py`) from a fresh layout -> (per-step
+    arrays, step of first success or None)."""
     rng = np.random.default_rng(seed)
+    play = Play(cfg, np.random.default_rng([seed, 1])) if how == "play" else None
     state = env.reset(seed)
     rgb, depth, states, actions, success = [], [], [], [], []
     first_success = None
     for t in range(cfg.max_steps + cfg.post_success_steps):
         frame_rgb, frame_depth = env.render()
         action = env.expert_action(state)
+        if play is not None:
+            action = play.act(action, state)
         if cfg.action_noise_std > 0:
             action = np.clip(action + rng.normal(0.0, cfg.action_noise_std, action.shape), -1, 1).astype(np.float32)
         rgb.append(frame_rgb)
@@ -132,7 +142,7 @@ def _run_slot(slot: Slot) -> dict:
     start, steps = time.perf_counter(), 0
     for attempt in range(cfg.max_attempts):
         seed = layout_seed(cfg.seed, slot.task, slot.k, attempt)
-        arrays, first_success = record_attempt(env, cfg, seed)
+        arrays, first_success = record_attempt(env, cfg, seed, behaviour(cfg, slot.role))
         steps += len(arrays["actions"])
         if first_success is None:
             continue
@@ -145,7 +155,8 @@ def _run_slot(slot: Slot) -> dict:
             role=slot.role,
             index=slot.index,
         )
-        meta = {"layout_seed": seed, "attempts": attempt + 1, "success_step": first_success, "steps": steps}
+        meta = {"layout_seed": seed, "attempts": attempt + 1, "success_step": first_success, "steps": steps,
+                "behaviour": behaviour(cfg, slot.role)}  # fmt: skip
         writer.write_episode(slot.index, ep, meta)
         return {
             "slot": slot.index,
