@@ -304,6 +304,20 @@ def cmd_pipeline(args) -> int:
     return 0
 
 
+def cmd_results_pages(args) -> int:
+    from unilact.results_pages import results_pages
+
+    differ = results_pages(args.root, check=args.check)
+    for page, block in differ:
+        print(f"{page}: block {block} {'differs from its files' if args.check else 'rewritten'}")
+    if args.check and differ:
+        print("unilact results-pages: run it without --check to rewrite them", file=sys.stderr)
+        return 1
+    if not differ:
+        print("every generated block matches its files")
+    return 0
+
+
 def cmd_info(args) -> int:
     import torch
 
@@ -551,6 +565,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--image-key", help="the camera feature the policy reads (default: the run's dataset's RGB camera)")
     p.add_argument("--n-action-steps", type=int, help="actions executed per chunk (default: the whole chunk)")
     p.set_defaults(func=cmd_export_lerobot)
+
+    p = sub.add_parser(
+        "results-pages",
+        help="rewrite the numbers of docs/results/README.md and README.md's Results from the committed result files",
+    )
+    p.add_argument("--check", action="store_true", help="write nothing; exit 1 naming each page and block that differs")
+    p.add_argument("--root", default=None, help="the repository checkout (default: the one this package is in)")
+    p.set_defaults(func=cmd_results_pages)
 
     p = sub.add_parser("info", help="model sizes (trainable / frozen parameters) of a preset, or of a trained policy")
     p.add_argument("--policy", help="a `pretrain` / `finetune` run directory: its sizes and the data it used")
