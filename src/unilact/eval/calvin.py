@@ -560,7 +560,7 @@ def write_results_md(out: Path, res: dict) -> Path:
     sr = res["chain_sr"]
     which = "the official chain list" if res["seed"] == 0 and n == NUM_CHAINS else f"chain seed {res['seed']}"
     replan = f"every {res['execute']} steps" if res["execute"] else "after each whole action chunk"
-    where = "A given environment" if res["dataset"] is None else f"Dataset `{res['dataset']}`"
+    where = "A given environment" if res["dataset"] is None else f"Dataset `{Path(res['dataset']).name}`"
     lines = [
         "# CALVIN long-horizon evaluation", "",
         f"{where}, label `{res['label']}`: {n} chains of {CHAIN_LEN} subtasks ({which}), "

@@ -30,7 +30,8 @@ def write_policy_report(run: Path, title: str, meta: dict, baselines: dict[str, 
     evals = [r for r in rows if any(k.startswith("eval/") for k in r)]
     trains = [r for r in rows if "train/loss" in r]
     last = evals[-1] if evals else {}
-    lines = [f"# {title}", "", f"Run `{run}`, step {meta.get('step', '?')}; dataset `{meta.get('dataset')}`; "
+    dataset = Path(meta["dataset"]).name if meta.get("dataset") else None  # names, not this machine's paths
+    lines = [f"# {title}", "", f"Run `{Path(run).name}`, step {meta.get('step', '?')}; dataset `{dataset}`; "
              f"{len(meta.get('train_episodes', []))} training / {len(meta.get('val_episodes', []))} held-out episodes.",
              ""]  # fmt: skip
     saved = run / "config.json"  # the policy's own settings, as save_policy wrote them
