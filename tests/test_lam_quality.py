@@ -32,7 +32,7 @@ def test_the_report_writes_every_motion_diagnostic(dataset, tmp_path):  # noqa: 
     assert set(q["code_spread"]) == {"rgb", "depth", "unified", "shared"}
     assert all(0 <= v["spread"] and v["codes"] >= 1 for v in q["code_spread"].values())
     # the fixture's task-0 has demos only, task-1 video only: the seen-only fit scores both groups
-    assert all({"r2", "r2_shuffled", "r2_seen", "r2_video_only"} <= set(p) for p in q["probe"].values())
+    assert all({"r2", "r2_dims", "r2_shuffled", "r2_seen", "r2_video_only"} <= set(p) for p in q["probe"].values())
     report = (run / "lam_report.md").read_text()
     assert "changed (" in report and "Does the decoder read its codes?" in report and "R² video-only" in report
     assert str(tmp_path) not in report  # the dataset is named, not this machine's path
@@ -104,3 +104,35 @@ def test_lam_report_rewrites_the_same_figures_from_the_weights(dataset, tmp_path
     assert main(["lam-report", "--lam", str(run), "--quiet"]) == 0
     assert json.loads((run / "lam_quality.json").read_text()) == written
     assert (run / "lam_report.md").is_file()
+
+
+def test_fsq_needs_as_many_grid_points_as_codes():
+    from unilact.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="unified_codebook_size"):
+        LAMConfig(mode="unilarn", quantiser="fsq", fsq_levels=[4, 4], codebook_size=16, unified_codebook_size=32)
+    with pytest.raises(ConfigError, match="quantiser"):
+        LAMConfig(quantiser="lfq")
+    LAMConfig(mode="rgb", quantiser="fsq", fsq_levels=[4, 4], codebook_size=16, unified_codebook_size=32)
+
+
+def test_an_fsq_lam_trains_labels_and_resumes_its_codes(dataset, tmp_path):  # noqa: F811
+    """FSQ's codes are grid points: distinct vectors for distinct indices, labels in range, and a
+    reloaded LAM gives the codes it was trained to."""
+    import dataclasses
+
+    from unilact.train.stage1 import label_dataset, load_lam, train_lam
+
+    cfg = tiny_cfg(steps=3)
+    cfg.lam = dataclasses.replace(cfg.lam, quantiser="fsq", fsq_levels=[4, 4])
+    run = train_lam(dataset, tmp_path / "run", cfg, progress=False)
+    q = json.loads((run / "lam_quality.json").read_text())
+    assert all(v["spread"] > 0.3 for v in q["code_spread"].values() if v["codes"] > 1)
+    model, _ = load_lam(run)
+    book = model.shared_codebook
+    vecs = book.get_codes_from_indices(torch.arange(16)[None])[0]
+    assert torch.pdist(vecs).min() > 1e-3  # 16 indices, 16 different vectors
+    cache = label_dataset(run, dataset, progress=False, label_set="fsq")
+    labels = np.load(cache.path / "labels" / "fsq" / "z_unified.npy")
+    used = labels[labels >= 0]
+    assert used.size and used.max() < 16 and used.min() >= 0

@@ -9,6 +9,7 @@ source and, for a misspelling, the nearest valid key.
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
 import types
 import typing
@@ -244,7 +245,14 @@ class LAMConfig:
     IDM / FDM:
         width, idm_depth, heads: the spatio-temporal IDM transformer.
         fdm_width, fdm_depth, fdm_heads, fdm_patch: the per-modality forward-dynamics decoders.
-    Vector quantisation (vector-quantize-pytorch; the choice is measured in docs/stage1.md):
+    Quantiser:
+        quantiser: `vq` (a learned codebook, the paper's; the settings below) or `fsq` (finite
+            scalar quantisation, vector-quantize-pytorch's FSQ: each token projected to
+            len(fsq_levels) bounded scalars rounded to a fixed grid, after a batch standardisation;
+            no codebook to collapse);
+        fsq_levels: the grid's levels per scalar; their product is the number of codes and must
+            equal codebook_size (and unified_codebook_size, where the mode has a unified codebook).
+    Vector quantisation (`quantiser: vq`; vector-quantize-pytorch; measured in docs/stage1.md):
         vq_ema: EMA codebook updates (True) or codebooks learned by the optimiser (False);
         vq_decay: EMA decay of the codebooks; vq_kmeans_init: k-means init on the first batch;
         vq_dead_code_ratio: codes whose EMA usage falls below this fraction of the mean are
@@ -283,6 +291,8 @@ class LAMConfig:
     fdm_depth: int = 2
     fdm_heads: int = 4
     fdm_patch: int = 8
+    quantiser: str = "vq"
+    fsq_levels: list[int] = field(default_factory=lambda: [8, 4, 4])
     vq_ema: bool = True
     vq_decay: float = 0.8
     vq_kmeans_init: bool = True
@@ -310,6 +320,19 @@ class LAMConfig:
                            (self.fdm_width, self.fdm_heads, "fdm_width")):  # fmt: skip
             if w % h:
                 raise ConfigError(f"lam.{name}={w} is not divisible by its heads={h}")
+        if self.quantiser not in ("vq", "fsq"):
+            raise ConfigError(f"lam.quantiser={self.quantiser!r} must be 'vq' or 'fsq'")
+        if self.quantiser == "fsq":
+            grid = math.prod(self.fsq_levels)
+            if min(self.fsq_levels, default=0) < 2:
+                raise ConfigError(f"lam.fsq_levels={self.fsq_levels} must be a non-empty list of levels >= 2")
+            sizes = {"codebook_size": self.codebook_size}
+            if self.mode in ("unilarn", "unified"):
+                sizes["unified_codebook_size"] = self.unified_codebook_size
+            bad = {k: v for k, v in sizes.items() if v != grid}
+            if bad:
+                raise ConfigError(f"lam.fsq_levels={self.fsq_levels} make {grid} codes; lam.{', lam.'.join(bad)} "
+                                  f"= {', '.join(map(str, bad.values()))} must equal it")  # fmt: skip
         if self.changed_weight < 0:
             raise ConfigError(f"lam.changed_weight={self.changed_weight} must be >= 0")
         if not 0 <= self.vq_dead_code_ratio < 1 or not 0 < self.vq_decay < 1:

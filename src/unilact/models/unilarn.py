@@ -15,7 +15,7 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 from torch import nn
-from vector_quantize_pytorch import VectorQuantize
+from vector_quantize_pytorch import FSQ, VectorQuantize
 
 from unilact.errors import UnilactError
 from unilact.models.blocks import Transformer, init_weights
@@ -101,7 +101,31 @@ def diversity_weight(cfg) -> float:
     return RGB_ONLY_DIVERSITY if cfg.mode in ("rgb", "rgb+depth") else 0.0
 
 
-def _vq(cfg, codebook_size: int, distributed: bool) -> VectorQuantize:
+class FSQCodebook(nn.Module):
+    """Finite scalar quantisation (vector-quantize-pytorch's FSQ) behind VectorQuantize's calls:
+    (B, N, D) -> (quantised (B, N, D), indices (B, N), zero loss); `get_codes_from_indices`.
+
+    z~ is first standardised per dimension over the batch (BatchNorm without affine; running
+    statistics at eval): an untrained IDM's outputs share one offset and differ by little, and
+    FSQ's fixed grid would round them all to one code, which no gradient then separates."""
+
+    def __init__(self, dim: int, levels: list[int]):
+        super().__init__()
+        self.norm = nn.BatchNorm1d(dim, affine=False)
+        self.fsq = FSQ(levels=list(levels), dim=dim)
+
+    def forward(self, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        q, idx = self.fsq(self.norm(z.flatten(0, 1)).view_as(z))
+        return q, idx.long(), torch.zeros(1, device=z.device)
+
+    def get_codes_from_indices(self, idx: torch.Tensor) -> torch.Tensor:
+        return self.fsq.indices_to_codes(idx.long())
+
+
+def _vq(cfg, codebook_size: int, distributed: bool) -> VectorQuantize | FSQCodebook:
+    """The quantiser of a codebook of `codebook_size` codes (`lam.quantiser`)."""
+    if cfg.quantiser == "fsq":
+        return FSQCodebook(cfg.code_dim, cfg.fsq_levels)
     return VectorQuantize(
         dim=cfg.code_dim,
         codebook_size=codebook_size,
