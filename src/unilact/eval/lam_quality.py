@@ -145,6 +145,7 @@ def codebook_usage(model, codes: dict) -> dict:
     return out
 
 
+@torch.no_grad()
 def code_spread(model, codes: dict) -> dict:
     """{codebook: mean pairwise distance and mean norm of the vectors of its codes in use, and their
     ratio `spread`}: many indices pointing at one vector have a spread near 0 whatever their perplexity."""
@@ -180,9 +181,10 @@ def latent_metrics(model, windows, indices) -> dict:
     return out
 
 
-def ridge_r2(x_train, y_train, x_test, y_test, lam: float = 1.0) -> float:
-    """R² (mean over target dims) of a ridge regression on standardised features; solved in the
-    dual (the same weights) when there are more features than samples."""
+def ridge_r2(x_train, y_train, x_test, y_test, lam: float = 1.0, per_dim: bool = False):
+    """R² (mean over target dims, or one per dim with `per_dim`) of a ridge regression on
+    standardised features; solved in the dual (the same weights) when there are more features
+    than samples."""
     mu, sd = x_train.mean(0), x_train.std(0) + 1e-6
     xt, xs = (x_train - mu) / sd, (x_test - mu) / sd
     ym = y_train.mean(0)
@@ -194,7 +196,8 @@ def ridge_r2(x_train, y_train, x_test, y_test, lam: float = 1.0) -> float:
     pred = xs @ w + ym
     ss_res = ((y_test - pred) ** 2).sum(0)
     ss_tot = ((y_test - y_test.mean(0)) ** 2).sum(0) + 1e-12
-    return float(np.mean(1 - ss_res / ss_tot))
+    r2 = 1 - ss_res / ss_tot
+    return [float(v) for v in r2] if per_dim else float(np.mean(r2))
 
 
 def seen_tasks(cache) -> set[str]:
@@ -219,7 +222,7 @@ def probe(model, train_windows, val_windows, max_train: int = 4000, seed: int = 
     """R² of latent -> mean action, per code name: `r2` fit on at most `max_train` training windows
     whose episode has actions and scored on held-out ones that have them (at most max_train / 2,
     evenly spaced over the seen and over the video-only tasks), against the same probe on shuffled
-    latents; `r2_seen` / `r2_video_only` fit on the sampled training windows of the seen tasks only
+    latents (`r2_dims`: `r2` per action dimension); `r2_seen` / `r2_video_only` fit on the sampled training windows of the seen tasks only
     and scored on the held-out windows of each group (absent where a group has fewer than two).
     {} when either side has fewer than two windows with actions (a video-only set has nothing to probe)."""
     rng = np.random.default_rng(seed)
@@ -237,7 +240,7 @@ def probe(model, train_windows, val_windows, max_train: int = 4000, seed: int = 
     out = {}
     for name in tr["feats"]:
         x, y, xv, yv = tr["feats"][name], tr["actions"], va["feats"][name], va["actions"]
-        out[name] = {"r2": ridge_r2(x, y, xv, yv),
+        out[name] = {"r2": ridge_r2(x, y, xv, yv), "r2_dims": ridge_r2(x, y, xv, yv, per_dim=True),
                      "r2_shuffled": ridge_r2(rng.permutation(x), y, rng.permutation(xv), yv)}  # fmt: skip
         if seen and fit_seen.sum() >= 2:
             for key, mask in scored.items():
@@ -329,10 +332,13 @@ def report_lines(q: dict, meta: dict) -> list[str]:
     lines += ["", "## Probe: latent -> mean action over the H steps (ridge, held-out R²)", "",
               "*All*: fit on training windows of every task with actions. *Seen* / *video-only*: fit on the seen "
               "tasks' training windows only, scored on the held-out windows of the seen and of the video-only "
-              "tasks (does the code -> action map transfer to tasks without demos).", "",
-              "| codes | R² all | R² shuffled latents | R² seen | R² video-only |", "|---|---|---|---|---|"]  # fmt: skip
+              "tasks (does the code -> action map transfer to tasks without demos). Per action dimension: in the "
+              "order of the dataset's actions (Meta-World: x, y, z, gripper).", "",
+              "| codes | R² all | R² all per action dimension | R² shuffled latents | R² seen | R² video-only |",
+              "|---|---|---|---|---|---|"]  # fmt: skip
     for name, p in q["probe"].items():
         cells = [f"{p[k]:.3f}" if k in p else "–" for k in ("r2", "r2_shuffled", "r2_seen", "r2_video_only")]
+        cells.insert(1, " / ".join(f"{v:.2f}" for v in p["r2_dims"]) if "r2_dims" in p else "–")
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
     if not q["probe"]:
         lines += ["", "No probe: the training or the held-out pairs have fewer than two windows with actions."]
