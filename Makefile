@@ -10,7 +10,7 @@ setup:
 demo: setup
 	.venv/bin/unilact pipeline --out runs/pipeline
 
-# Every stage of the pipeline for real at tiny size (about a minute).
+# Every stage of the pipeline for real at tiny size.
 smoke: setup
 	.venv/bin/unilact pipeline --preset smoke --out runs/pipeline-smoke
 
@@ -25,3 +25,4 @@ libero: setup
 
 lint: setup
 	.venv/bin/ruff check src tests benchmarks scripts examples experiments plugins
+	.venv/bin/ruff format --check src tests benchmarks scripts examples experiments plugins

@@ -59,12 +59,18 @@ def build(preset: str, overrides: list[str], mode: str, batch_size: int, stage: 
     s, k = model.cfg.image_size, model.chunk
     rgb = torch.randint(0, 256, (batch_size, 3, s, s), dtype=torch.uint8, generator=gen)
     texts = ["push the puck to the goal", "reach the goal", "open the door", "press the button"] * (batch_size // 4 + 1)
-    batch = {"rgb": rgb, "instruction": texts[:batch_size], "actions": torch.rand(batch_size, k, 4, generator=gen) * 2 - 1,
-             "action_mask": torch.ones(batch_size, k, dtype=torch.bool),
-             "latent_valid": torch.ones(batch_size, dtype=torch.bool)}  # fmt: skip
+    batch = {
+        "rgb": rgb,
+        "instruction": texts[:batch_size],
+        "actions": torch.rand(batch_size, k, 4, generator=gen) * 2 - 1,
+        "action_mask": torch.ones(batch_size, k, dtype=torch.bool),
+        "latent_valid": torch.ones(batch_size, dtype=torch.bool),
+    }
     n = model.latent.queries
-    batch["targets"] = {f"{LABELS}/z_{c}": torch.randint(0, size, (batch_size, n), generator=gen)
-                        for c, size in model.latent.sizes.items()}  # fmt: skip
+    batch["targets"] = {
+        f"{LABELS}/z_{c}": torch.randint(0, size, (batch_size, n), generator=gen)
+        for c, size in model.latent.sizes.items()
+    }
     forward = model
     if mode == "channels-last":
         model.to(memory_format=torch.channels_last)
@@ -99,8 +105,12 @@ def main() -> None:
     ap.add_argument("--batch-size", type=int, help="default: the preset's finetune.batch_size")
     ap.add_argument("--rounds", type=int, default=5, help="round-robin rounds (each times every mode once)")
     ap.add_argument("--steps", type=int, default=10, help="timed steps per mode and round")
-    ap.add_argument("--stage", default="none", choices=STAGES,
-                    help="none: the no-latent policy's stage 3; pretrain / finetune: a latent variant's stage 2 / 3")  # fmt: skip
+    ap.add_argument(
+        "--stage",
+        default="none",
+        choices=STAGES,
+        help="none: the no-latent policy's stage 3; pretrain / finetune: a latent variant's stage 2 / 3",
+    )
     ap.add_argument("--modes", default=",".join(MODES), help=f"comma-separated subset of {','.join(MODES)}")
     ap.add_argument("overrides", nargs="*", metavar="KEY=VALUE")
     args = ap.parse_args()
@@ -110,9 +120,11 @@ def main() -> None:
     cfg = load_config(args.preset, args.overrides)
     b = args.batch_size or cfg.finetune.batch_size
     what = {"none": "no-latent stage 3", "pretrain": "latent stage 2", "finetune": "latent stage 3"}[args.stage]
-    print(f"preset {args.preset}, {what}, batch {b}, {torch.get_num_threads()} torch thread(s), "
-          f"torch {torch.__version__}, CPU {torch.backends.cpu.get_cpu_capability()}, "
-          f"bf16 kernels {'yes' if cpu_has_bf16_kernels() else 'no (bf16 is emulated)'}")  # fmt: skip
+    print(
+        f"preset {args.preset}, {what}, batch {b}, {torch.get_num_threads()} torch thread(s), "
+        f"torch {torch.__version__}, CPU {torch.backends.cpu.get_cpu_capability()}, "
+        f"bf16 kernels {'yes' if cpu_has_bf16_kernels() else 'no (bf16 is emulated)'}"
+    )
     steps, warm = {}, {}
     for m in modes:
         fn = build(args.preset, args.overrides, m, b, args.stage)

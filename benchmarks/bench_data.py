@@ -54,8 +54,9 @@ class LeRobotFrames:
     def frame(self, i: int, t: int) -> tuple[np.ndarray, np.ndarray]:
         ds, meta = self.ds, self.ds.episodes[i]
         key = f"videos/{ds.rgb_key}/"
-        rel = ds.info["video_path"].format(video_key=ds.rgb_key, chunk_index=meta[key + "chunk_index"],
-                                           file_index=meta[key + "file_index"])  # fmt: skip
+        rel = ds.info["video_path"].format(
+            video_key=ds.rgb_key, chunk_index=meta[key + "chunk_index"], file_index=meta[key + "file_index"]
+        )
         rgb = decode_video(ds.root / rel, meta[key + "from_timestamp"] + t / ds.fps, 1)[0]
         table = self.tables.get(i)
         if table is None:  # generous to the baseline: the episode's depth PNG bytes stay in memory

@@ -65,12 +65,29 @@ STAGES: dict[str, tuple[Callable[..., Stage], str]] = {  # builder, the TrainCon
     "stage3": (stage3, "finetune"),
 }
 TINY_OVERRIDES = (
-    "data.resolution=32", "lam.image_size=32", "lam.width=32", "lam.idm_depth=1", "lam.heads=2", "lam.queries=4",
-    "lam.codebook_size=16", "lam.unified_codebook_size=16", "lam.fdm_width=32", "lam.fdm_depth=1", "lam.fdm_heads=2",
-    "lam.fdm_patch=8", "policy.image_size=32", "policy.patch=8", "policy.width=32", "policy.depth=1",
-    "policy.heads=2", "policy.mlp_hidden=32", "policy.text_tokens=8",
-    "lam_train.batch_size=4", "pretrain.batch_size=4", "finetune.batch_size=4",
-)  # fmt: skip
+    "data.resolution=32",
+    "lam.image_size=32",
+    "lam.width=32",
+    "lam.idm_depth=1",
+    "lam.heads=2",
+    "lam.queries=4",
+    "lam.codebook_size=16",
+    "lam.unified_codebook_size=16",
+    "lam.fdm_width=32",
+    "lam.fdm_depth=1",
+    "lam.fdm_heads=2",
+    "lam.fdm_patch=8",
+    "policy.image_size=32",
+    "policy.patch=8",
+    "policy.width=32",
+    "policy.depth=1",
+    "policy.heads=2",
+    "policy.mlp_hidden=32",
+    "policy.text_tokens=8",
+    "lam_train.batch_size=4",
+    "pretrain.batch_size=4",
+    "finetune.batch_size=4",
+)
 
 
 @dataclass
@@ -108,20 +125,64 @@ class Plan:
     assumed_mfu: float = 0.3
 
 
-FULL = Plan(overrides=(), steps=5, warmup=2, flop_steps=1, infer_reps=20, peak_n=8192, peak_reps=5, peak_per_rep=10,
-            real_preset="cpu", real_steps=200, real_episodes=24, real_frames=40,
-            gflop_per_sample={"stage1": 373.0, "stage1_encoder": 865.0, "stage2": 115.0, "stage2_encoder": 238.0,
-                              "stage3": 245.0, "stage3_encoder": 245.0},
-            overhead_s={"peak": 10, "stage1": 45, "stage2": 30, "stage3": 30, "inference": 45, "real_run": 60,
-                        "feature_cache": 60},
-            real_step_s=0.05, ref_peak=700e12)  # fmt: skip
-TINY = Plan(overrides=TINY_OVERRIDES, steps=2, warmup=1, flop_steps=1, infer_reps=3, peak_n=256, peak_reps=3,
-            peak_per_rep=1, real_preset="smoke", real_steps=10, real_episodes=8, real_frames=24,
-            gflop_per_sample={"stage1": 0.05, "stage1_encoder": 0.05, "stage2": 0.01, "stage2_encoder": 0.01,
-                              "stage3": 0.01, "stage3_encoder": 0.01},
-            overhead_s={"peak": 1, "stage1": 6, "stage2": 6, "stage3": 6, "inference": 6, "real_run": 30,
-                        "feature_cache": 10},
-            real_step_s=0.1, ref_peak=5e9)  # fmt: skip
+FULL = Plan(
+    overrides=(),
+    steps=5,
+    warmup=2,
+    flop_steps=1,
+    infer_reps=20,
+    peak_n=8192,
+    peak_reps=5,
+    peak_per_rep=10,
+    real_preset="cpu",
+    real_steps=200,
+    real_episodes=24,
+    real_frames=40,
+    gflop_per_sample={
+        "stage1": 373.0,
+        "stage1_encoder": 865.0,
+        "stage2": 115.0,
+        "stage2_encoder": 238.0,
+        "stage3": 245.0,
+        "stage3_encoder": 245.0,
+    },
+    overhead_s={
+        "peak": 10,
+        "stage1": 45,
+        "stage2": 30,
+        "stage3": 30,
+        "inference": 45,
+        "real_run": 60,
+        "feature_cache": 60,
+    },
+    real_step_s=0.05,
+    ref_peak=700e12,
+)
+TINY = Plan(
+    overrides=TINY_OVERRIDES,
+    steps=2,
+    warmup=1,
+    flop_steps=1,
+    infer_reps=3,
+    peak_n=256,
+    peak_reps=3,
+    peak_per_rep=1,
+    real_preset="smoke",
+    real_steps=10,
+    real_episodes=8,
+    real_frames=24,
+    gflop_per_sample={
+        "stage1": 0.05,
+        "stage1_encoder": 0.05,
+        "stage2": 0.01,
+        "stage2_encoder": 0.01,
+        "stage3": 0.01,
+        "stage3_encoder": 0.01,
+    },
+    overhead_s={"peak": 1, "stage1": 6, "stage2": 6, "stage3": 6, "inference": 6, "real_run": 30, "feature_cache": 10},
+    real_step_s=0.1,
+    ref_peak=5e9,
+)
 
 
 @dataclass
@@ -161,17 +222,28 @@ def peak_memory_gb(device: torch.device) -> float | None:
 
 def device_info(device: torch.device) -> dict:
     """Name, versions and the CUDA features the training path relies on."""
-    info = {"type": device.type, "torch": torch.__version__, "cuda": torch.version.cuda,
-            "nccl_available": torch.distributed.is_available() and torch.distributed.is_nccl_available(),
-            "nccl_note": "not exercised: one GPU (multi-GPU DDP over NCCL: docs/scaleout.md)"}  # fmt: skip
+    info = {
+        "type": device.type,
+        "torch": torch.__version__,
+        "cuda": torch.version.cuda,
+        "nccl_available": torch.distributed.is_available() and torch.distributed.is_nccl_available(),
+        "nccl_note": "not exercised: one GPU (multi-GPU DDP over NCCL: docs/scaleout.md)",
+    }
     if device.type == "cuda":
         props = torch.cuda.get_device_properties(device)
-        info |= {"name": props.name, "capability": f"{props.major}.{props.minor}", "memory_gb": props.total_memory / 1e9,
-                 "bf16": torch.cuda.is_bf16_supported(), "tf32_matmul": torch.backends.cuda.matmul.allow_tf32,
-                 "sdpa_enabled": {"flash": torch.backends.cuda.flash_sdp_enabled(),
-                                  "mem_efficient": torch.backends.cuda.mem_efficient_sdp_enabled(),
-                                  "cudnn": torch.backends.cuda.cudnn_sdp_enabled(),
-                                  "math": torch.backends.cuda.math_sdp_enabled()}}  # fmt: skip
+        info |= {
+            "name": props.name,
+            "capability": f"{props.major}.{props.minor}",
+            "memory_gb": props.total_memory / 1e9,
+            "bf16": torch.cuda.is_bf16_supported(),
+            "tf32_matmul": torch.backends.cuda.matmul.allow_tf32,
+            "sdpa_enabled": {
+                "flash": torch.backends.cuda.flash_sdp_enabled(),
+                "mem_efficient": torch.backends.cuda.mem_efficient_sdp_enabled(),
+                "cudnn": torch.backends.cuda.cudnn_sdp_enabled(),
+                "math": torch.backends.cuda.math_sdp_enabled(),
+            },
+        }
     else:
         info |= {"name": platform.processor() or platform.machine() or "cpu", "threads": torch.get_num_threads()}
     return info
@@ -249,8 +321,12 @@ def measure_stage(ctx: Context, name: str, b: int, cached: bool) -> dict:
     row = bench(stage, p.steps, p.warmup, p.flop_steps, "bf16", deadline=ctx.deadline)
     row["peak_mem_gb"] = peak_memory_gb(device)
     row["sdpa_kernels"] = attention_kernels(stage)
-    row |= {"variant": "cached features" if cached else "encoder every step", "batch": b,
-            "mfu": row["flops_s"] / ctx.peak if ctx.peak else None, "loss_finite": math.isfinite(row["last_loss"])}  # fmt: skip
+    row |= {
+        "variant": "cached features" if cached else "encoder every step",
+        "batch": b,
+        "mfu": row["flops_s"] / ctx.peak if ctx.peak else None,
+        "loss_finite": math.isfinite(row["last_loss"]),
+    }
     return row
 
 
@@ -268,7 +344,11 @@ def fit_batch(ctx: Context, name: str, want: int, cached: bool, measure=measure_
             raise RuntimeError(f"{name}: out of memory even at batch 1")
         b = max(1, b // 2)
         print(f"  {name}: out of memory at batch {failed[-1]}, trying {b}", flush=True)
-    note = f"preset batch {want}" if not failed else f"preset batch {want} did not fit (out of memory at {failed}); largest of {want}/2^k that fits"
+    note = (
+        f"preset batch {want}"
+        if not failed
+        else f"preset batch {want} did not fit (out of memory at {failed}); largest of {want}/2^k that fits"
+    )
     return row | {"preset_batch": want, "oom_batches": failed, "batch_note": note}
 
 
@@ -320,10 +400,17 @@ def feature_cache_section(ctx: Context) -> dict:
         if cache["batch"] != enc["batch"]:
             enc = measure_stage(ctx, name, cache["batch"], cached=False)
         b = enc["batch"]
-        out[name] = {"batch": b, "encoder_ms": enc["step_ms"], "cached_ms": cache["step_ms"],
-                     "ratio": enc["step_ms"] / cache["step_ms"], "gflop_encoder": enc["gflop"],
-                     "gflop_cached": cache["gflop"], "flop_ratio": enc["gflop"] / cache["gflop"],
-                     "peak_mem_gb_encoder": enc["peak_mem_gb"], "peak_mem_gb_cached": cache["peak_mem_gb"]}  # fmt: skip
+        out[name] = {
+            "batch": b,
+            "encoder_ms": enc["step_ms"],
+            "cached_ms": cache["step_ms"],
+            "ratio": enc["step_ms"] / cache["step_ms"],
+            "gflop_encoder": enc["gflop"],
+            "gflop_cached": cache["gflop"],
+            "flop_ratio": enc["gflop"] / cache["gflop"],
+            "peak_mem_gb_encoder": enc["peak_mem_gb"],
+            "peak_mem_gb_cached": cache["peak_mem_gb"],
+        }
         if not (math.isfinite(enc["last_loss"]) and math.isfinite(cache["last_loss"])):
             problems.append(f"{name}: loss is not finite")
     return out | {"ok": not problems, "problems": problems}
@@ -332,8 +419,7 @@ def feature_cache_section(ctx: Context) -> dict:
 # ---------------------------------------------------------------- the real training run
 
 
-GOALS = {"top left": (0.25, 0.25), "top right": (0.75, 0.25), "bottom left": (0.25, 0.75),
-         "bottom right": (0.75, 0.75)}  # fmt: skip
+GOALS = {"top left": (0.25, 0.25), "top right": (0.75, 0.25), "bottom left": (0.25, 0.75), "bottom right": (0.75, 0.75)}
 
 
 def _square(img: np.ndarray, centre: np.ndarray, r: int, value) -> None:
@@ -363,8 +449,16 @@ def reach_episode(rng: np.random.Generator, goal: str, size: int, frames: int, i
         _square(rgb[t], pos, r, (40, 220, 40))
         _square(depth[t], pos, r, 1.1)
         pos = np.clip(pos + 0.05 * a + rng.normal(0, 0.005, 2), 0, 1)
-    return Episode(rgb=rgb, depth=depth, actions=actions, instruction=f"move the green block to the {goal}",
-                   task=f"reach-{goal.replace(' ', '-')}", fps=20, role=role, index=index)  # fmt: skip
+    return Episode(
+        rgb=rgb,
+        depth=depth,
+        actions=actions,
+        instruction=f"move the green block to the {goal}",
+        task=f"reach-{goal.replace(' ', '-')}",
+        fps=20,
+        role=role,
+        index=index,
+    )
 
 
 def write_reach_dataset(root: Path, episodes: int, frames: int, size: int, seed: int = 0) -> Path:
@@ -391,15 +485,27 @@ def curve_summary(losses: list[float]) -> dict:
     q = max(1, len(losses) // 4)
     finite = bool(losses) and all(math.isfinite(v) for v in losses)
     first, last = (float(np.mean(losses[:q])), float(np.mean(losses[-q:]))) if losses else (None, None)
-    return {"first_quarter": first, "last_quarter": last, "points": len(losses), "losses": losses,
-            "finite": finite, "falling": finite and len(losses) >= 2 and last < first}  # fmt: skip
+    return {
+        "first_quarter": first,
+        "last_quarter": last,
+        "points": len(losses),
+        "losses": losses,
+        "finite": finite,
+        "falling": finite and len(losses) >= 2 and last < first,
+    }
 
 
 def real_run_overrides(steps: int) -> list[str]:
     out = []
     for sec in ("lam_train", "pretrain", "finetune"):
-        out += [f"{sec}.steps={steps}", f"{sec}.precision=bf16", f"{sec}.log_every={max(1, steps // 20)}",
-                f"{sec}.eval_every={steps}", f"{sec}.ckpt_every={steps}", f"{sec}.warmup_steps={max(1, steps // 10)}"]  # fmt: skip
+        out += [
+            f"{sec}.steps={steps}",
+            f"{sec}.precision=bf16",
+            f"{sec}.log_every={max(1, steps // 20)}",
+            f"{sec}.eval_every={steps}",
+            f"{sec}.ckpt_every={steps}",
+            f"{sec}.warmup_steps={max(1, steps // 10)}",
+        ]
     return out
 
 
@@ -439,11 +545,19 @@ def real_run_section(ctx: Context) -> dict:
     seconds = {"stage1": t1 - t0, "stage2": t3 - t2, "stage3": time.perf_counter() - t3}
     for name, run in runs.items():
         out[name] = curve_summary(loss_curve(run)) | {"seconds": seconds[name], "steps": p.real_steps}
-    problems = [f"{k}: loss {'not finite' if not v['finite'] else 'not falling'}" for k, v in out.items()
-                if not (v["finite"] and v["falling"])]  # fmt: skip
-    return out | {"preset": p.real_preset, "label_s": t2 - t1, "text_encoder": text_name,
-                  "dataset": f"{p.real_episodes} synthetic reach episodes x {p.real_frames} frames at "
-                             f"{cfg.data.resolution} px", "ok": not problems, "problems": problems}  # fmt: skip
+    problems = [
+        f"{k}: loss {'not finite' if not v['finite'] else 'not falling'}"
+        for k, v in out.items()
+        if not (v["finite"] and v["falling"])
+    ]
+    return out | {
+        "preset": p.real_preset,
+        "label_s": t2 - t1,
+        "text_encoder": text_name,
+        "dataset": f"{p.real_episodes} synthetic reach episodes x {p.real_frames} frames at {cfg.data.resolution} px",
+        "ok": not problems,
+        "problems": problems,
+    }
 
 
 # ---------------------------------------------------------------- estimates and the runner
@@ -511,16 +625,24 @@ class Runner:
                 if not ok:
                     entry["reason"] = "; ".join(result.get("problems", []))
             except Exception as e:  # recorded, and the other sections still run
-                entry = {"status": "failed", "reason": f"{type(e).__name__}: {e}",
-                         "traceback": traceback.format_exc(limit=-8).splitlines()[-24:]}  # fmt: skip
+                entry = {
+                    "status": "failed",
+                    "reason": f"{type(e).__name__}: {e}",
+                    "traceback": traceback.format_exc(limit=-8).splitlines()[-24:],
+                }
             free_memory(self.ctx.device)
             entry |= {"seconds": time.perf_counter() - t, "estimate_s": est}
-            print(f"[{name}] {entry['status']} in {entry['seconds']:.1f} s"
-                  + (f": {entry['reason']}" if entry["status"] != "ok" else ""), flush=True)  # fmt: skip
+            print(
+                f"[{name}] {entry['status']} in {entry['seconds']:.1f} s"
+                + (f": {entry['reason']}" if entry["status"] != "ok" else ""),
+                flush=True,
+            )
         self.ctx.rows[name] = entry
         self.report["sections"][name] = entry
         self.report["elapsed_s"] = time.perf_counter() - self.t0
-        self.report["skipped"] = {k: v["reason"] for k, v in self.report["sections"].items() if v["status"] == "skipped"}
+        self.report["skipped"] = {
+            k: v["reason"] for k, v in self.report["sections"].items() if v["status"] == "skipped"
+        }
         self.report["failed"] = {k: v["reason"] for k, v in self.report["sections"].items() if v["status"] == "failed"}
         if self.out:
             self.out.parent.mkdir(parents=True, exist_ok=True)
@@ -528,16 +650,33 @@ class Runner:
         return entry
 
 
-def run_all(plan: Plan, device: torch.device, budget_s: float, out: Path | None, workdir: Path,
-            sections=SECTIONS, mode: str = "full") -> dict:  # fmt: skip
+def run_all(
+    plan: Plan,
+    device: torch.device,
+    budget_s: float,
+    out: Path | None,
+    workdir: Path,
+    sections=SECTIONS,
+    mode: str = "full",
+) -> dict:
     """Every section of `sections` in order under `budget_s` -> the report (also written to `out`)."""
     overrides = plan.overrides
     if mode == "tiny":
         overrides += tiny_checkpoints(workdir)
     ctx = Context(device, plan, overrides, workdir)
-    report = {"benchmark": "bench_gpu", "mode": mode, "preset": PRESET, "overrides": list(plan.overrides),
-              "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "device": device_info(device), "budget_s": budget_s,
-              "plan": dataclasses.asdict(plan), "sections": {}, "skipped": {}, "failed": {}}  # fmt: skip
+    report = {
+        "benchmark": "bench_gpu",
+        "mode": mode,
+        "preset": PRESET,
+        "overrides": list(plan.overrides),
+        "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        "device": device_info(device),
+        "budget_s": budget_s,
+        "plan": dataclasses.asdict(plan),
+        "sections": {},
+        "skipped": {},
+        "failed": {},
+    }
     runner = Runner(ctx, budget_s, out, report)
     for name in sections:
         runner.run(name)
@@ -572,38 +711,56 @@ def _counts(counts: dict[str, int]) -> str:
 
 
 def _stage_rows(s: dict) -> list[tuple[str, str]]:
-    return [(s["name"].removesuffix(" +cache"),
-             f"{s['variant']} | batch {s['batch']} ({s['batch_note']}) | {s['step_ms']:.1f} ms/step | "
-             f"{s['samples_s']:.1f} samples/s"),
-            ("  FLOPs, MFU, memory",
-             f"{_si(s['gflop'] * 1e9, 'FLOP')}/step | {_si(s['flops_s'], 'FLOP')}/s | MFU {_f(s['mfu'], '.1%')} | "
-             f"peak mem {_f(s['peak_mem_gb'], '.1f')} GB | {s['params_M']:.2f} M trainable"),
-            ("  CUDA path", f"fused AdamW {s['fused_adamw']} | SDPA {_counts(s['sdpa_kernels'])} | "
-                            f"loss {s['last_loss']:.4g}")]  # fmt: skip
+    return [
+        (
+            s["name"].removesuffix(" +cache"),
+            f"{s['variant']} | batch {s['batch']} ({s['batch_note']}) | {s['step_ms']:.1f} ms/step | "
+            f"{s['samples_s']:.1f} samples/s",
+        ),
+        (
+            "  FLOPs, MFU, memory",
+            f"{_si(s['gflop'] * 1e9, 'FLOP')}/step | {_si(s['flops_s'], 'FLOP')}/s | MFU {_f(s['mfu'], '.1%')} | "
+            f"peak mem {_f(s['peak_mem_gb'], '.1f')} GB | {s['params_M']:.2f} M trainable",
+        ),
+        (
+            "  CUDA path",
+            f"fused AdamW {s['fused_adamw']} | SDPA {_counts(s['sdpa_kernels'])} | loss {s['last_loss']:.4g}",
+        ),
+    ]
 
 
 def _latency(r: dict, paper_ms: float) -> str:
-    return (f"KV cache {r['kv_cache_ms']:.1f} ms | recompute {r['recompute_ms']:.1f} ms ({r['speedup']:.2f}x) | "
-            f"no latents {r['skip_latents_ms']:.1f} ms | vs paper {paper_ms:.0f} ms: {r['kv_cache_vs_paper']:.2f}x | "
-            f"same codes {r['codes_equal']}")  # fmt: skip
+    return (
+        f"KV cache {r['kv_cache_ms']:.1f} ms | recompute {r['recompute_ms']:.1f} ms ({r['speedup']:.2f}x) | "
+        f"no latents {r['skip_latents_ms']:.1f} ms | vs paper {paper_ms:.0f} ms: {r['kv_cache_vs_paper']:.2f}x | "
+        f"same codes {r['codes_equal']}"
+    )
 
 
 def _curve(r: dict) -> str:
-    return (f"{_f(r['first_quarter'], '.4g')} -> {_f(r['last_quarter'], '.4g')} (first -> last quarter of "
-            f"{r['steps']} steps, {r['seconds']:.1f} s) | finite {r['finite']} | falling {r['falling']}")  # fmt: skip
+    return (
+        f"{_f(r['first_quarter'], '.4g')} -> {_f(r['last_quarter'], '.4g')} (first -> last quarter of "
+        f"{r['steps']} steps, {r['seconds']:.1f} s) | finite {r['finite']} | falling {r['falling']}"
+    )
 
 
 def _cache_ratio(r: dict) -> str:
-    return (f"encoder every step {r['encoder_ms']:.1f} ms | cached {r['cached_ms']:.1f} ms | "
-            f"ratio {r['ratio']:.2f}x (FLOP ratio {r['flop_ratio']:.2f}x)")  # fmt: skip
+    return (
+        f"encoder every step {r['encoder_ms']:.1f} ms | cached {r['cached_ms']:.1f} ms | "
+        f"ratio {r['ratio']:.2f}x (FLOP ratio {r['flop_ratio']:.2f}x)"
+    )
 
 
 ROW_FORMATS: dict[str, Callable[[dict], list[tuple[str, str]]]] = {
-    "peak": lambda s: [("bf16 matmul peak", f"{_si(s['bf16_matmul_tflops'] * 1e12, 'FLOP')}/s ({s['n']}^3 torch.mm, best)")],
+    "peak": lambda s: [
+        ("bf16 matmul peak", f"{_si(s['bf16_matmul_tflops'] * 1e12, 'FLOP')}/s ({s['n']}^3 torch.mm, best)")
+    ],
     **{name: _stage_rows for name in STAGES},
     "inference": lambda s: [(f"batch 1, {p}", _latency(s[p], s["paper_ms"])) for p in ("fp32", "bf16")],
-    "real_run": lambda s: [("setup", f"{s['preset']} preset, {s['dataset']}, text: {s['text_encoder']}")]
-    + [(f"{st} loss", _curve(s[st])) for st in STAGES],
+    "real_run": lambda s: (
+        [("setup", f"{s['preset']} preset, {s['dataset']}, text: {s['text_encoder']}")]
+        + [(f"{st} loss", _curve(s[st])) for st in STAGES]
+    ),
     "feature_cache": lambda s: [(f"{st}, batch {s[st]['batch']}", _cache_ratio(s[st])) for st in ("stage1", "stage2")],
 }
 
@@ -619,9 +776,11 @@ def section_rows(name: str, s: dict) -> list[tuple[str, str]]:
 
 def format_table(report: dict) -> str:
     d = report["device"]
-    lines = [f"bench_gpu ({report['mode']}), preset {report['preset']}, {d['name']} ({d['type']}), torch {d['torch']}"
-             f", CUDA {d['cuda']}; {report.get('elapsed_s', 0):.0f} s of --budget-s {report['budget_s']:.0f}",
-             f"NCCL available: {d['nccl_available']} ({d['nccl_note']})"]  # fmt: skip
+    lines = [
+        f"bench_gpu ({report['mode']}), preset {report['preset']}, {d['name']} ({d['type']}), torch {d['torch']}"
+        f", CUDA {d['cuda']}; {report.get('elapsed_s', 0):.0f} s of --budget-s {report['budget_s']:.0f}",
+        f"NCCL available: {d['nccl_available']} ({d['nccl_note']})",
+    ]
     for name, s in report["sections"].items():
         for i, (label, value) in enumerate(section_rows(name, s)):
             lines.append(f"{name if i == 0 else '':14s} {label:34s} {value}")
@@ -631,8 +790,12 @@ def format_table(report: dict) -> str:
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--tiny", action="store_true", help="every code path on CPU at small shapes (CI), ~1 min")
-    p.add_argument("--budget-s", type=float, default=None, help="wall-clock budget; sections that would not fit "
-                   "are skipped and said so (default 480 = 8 min, --tiny 600)")  # fmt: skip
+    p.add_argument(
+        "--budget-s",
+        type=float,
+        default=None,
+        help="wall-clock budget; sections that would not fit are skipped and said so (default 480 = 8 min, --tiny 600)",
+    )
     p.add_argument("--out", type=Path, default=None, help="the JSON (default runs/bench_gpu[_tiny].json)")
     p.add_argument("--device", default=None, help="default: cuda when available (never with --tiny), else cpu")
     p.add_argument("--sections", default=",".join(SECTIONS), help=f"comma-separated subset of {','.join(SECTIONS)}")
@@ -649,8 +812,10 @@ def main() -> None:
     if unknown:
         raise SystemExit(f"--sections: {unknown} not among {SECTIONS}")
     if not args.tiny and args.device is None and not torch.cuda.is_available():
-        raise SystemExit(f"torch {torch.__version__} sees no CUDA device: use --tiny on a CPU (or --device cpu to "
-                         "run the full sizes there anyway, which the budget mostly skips); docs/gpu.md")  # fmt: skip
+        raise SystemExit(
+            f"torch {torch.__version__} sees no CUDA device: use --tiny on a CPU (or --device cpu to "
+            "run the full sizes there anyway, which the budget mostly skips); docs/gpu.md"
+        )
     device = torch.device(args.device or ("cuda" if torch.cuda.is_available() and not args.tiny else "cpu"))
     if device.type == "cuda" and not torch.cuda.is_available():
         raise SystemExit(f"--device {args.device}: torch {torch.__version__} sees no CUDA device (see docs/gpu.md)")

@@ -49,8 +49,9 @@ def time_call(fn, reps: int, device: torch.device = CPU) -> list[float]:
 
 
 @torch.no_grad()
-def bench(preset: str, reps: int, overrides: tuple[str, ...] = (), device: torch.device = CPU,
-          precision: str = "fp32") -> dict:  # fmt: skip
+def bench(
+    preset: str, reps: int, overrides: tuple[str, ...] = (), device: torch.device = CPU, precision: str = "fp32"
+) -> dict:
     """Median ms per `generate` at batch 1 (KV cache, recompute, no latents) under `precision`."""
     model = build(preset, overrides, device)
     size = model.cfg.image_size
@@ -94,15 +95,21 @@ def main() -> None:
     args = p.parse_args()
     torch.set_num_threads(args.threads)
     print(f"policy step latency at batch 1, {torch.get_num_threads()} threads, median of {args.reps} (ms)")
-    print(f"{'preset':8s} {'trainable':>10s} {'N':>3s} {'KV cache':>9s} {'recompute':>10s} {'ratio':>6s} {'no latents':>11s}")
+    print(
+        f"{'preset':8s} {'trainable':>10s} {'N':>3s} {'KV cache':>9s} {'recompute':>10s} {'ratio':>6s} {'no latents':>11s}"
+    )
     for preset in args.presets.split(","):
         r = bench(preset, args.reps if preset == "cpu" else max(3, args.reps // 10))
         assert r["codes_equal"], "KV-cache decoding gave other codes than recomputing"
-        print(f"{r['preset']:8s} {r['trainable_M']:9.2f}M {r['N']:3d} {r['kv_cache_ms']:9.1f} {r['recompute_ms']:10.1f} "
-              f"{r['speedup']:5.2f}x {r['skip_latents_ms']:11.1f}")  # fmt: skip
+        print(
+            f"{r['preset']:8s} {r['trainable_M']:9.2f}M {r['N']:3d} {r['kv_cache_ms']:9.1f} {r['recompute_ms']:10.1f} "
+            f"{r['speedup']:5.2f}x {r['skip_latents_ms']:11.1f}"
+        )
         if preset == "paper":
-            print(f"         paper preset: {r['trainable_M']:.1f} M trainable (the paper: {PAPER_TRAINABLE_M} M), "
-                  f"{r['frozen_M']:.1f} M frozen (MAE ViT-L/16 + T5-base encoder)")  # fmt: skip
+            print(
+                f"         paper preset: {r['trainable_M']:.1f} M trainable (the paper: {PAPER_TRAINABLE_M} M), "
+                f"{r['frozen_M']:.1f} M frozen (MAE ViT-L/16 + T5-base encoder)"
+            )
     print("targets: KV cache >= 2x faster than recompute at N = 8; cpu preset step <= 30 ms")
 
 

@@ -39,9 +39,12 @@ def build(cls, cfg) -> UniLACT:
 def batch(cfg, b: int) -> dict:
     s, k = cfg.policy.image_size, cfg.data.action_chunk
     sentences = [t for task in DEFAULT_SEEN_TASKS for t in training_instructions(task)]
-    return {"rgb": torch.randint(0, 256, (b, 3, s, s), dtype=torch.uint8),
-            "instruction": [sentences[i % len(sentences)] for i in range(b)],
-            "actions": torch.rand(b, k, 4) * 2 - 1, "action_mask": torch.ones(b, k, dtype=torch.bool)}  # fmt: skip
+    return {
+        "rgb": torch.randint(0, 256, (b, 3, s, s), dtype=torch.uint8),
+        "instruction": [sentences[i % len(sentences)] for i in range(b)],
+        "actions": torch.rand(b, k, 4) * 2 - 1,
+        "action_mask": torch.ones(b, k, dtype=torch.bool),
+    }
 
 
 def step(model: UniLACT, opt, x: dict) -> None:
@@ -74,8 +77,10 @@ def main() -> None:
             step(m, opts[name], x)
             if i >= 3:
                 times[name].append(time.perf_counter() - t)
-    print(f"no-latent stage-3 step, preset {args.preset}, batch {args.batch_size}, {args.threads} thread(s), "
-          f"median of {args.steps}; same actions at init: {same}")  # fmt: skip
+    print(
+        f"no-latent stage-3 step, preset {args.preset}, batch {args.batch_size}, {args.threads} thread(s), "
+        f"median of {args.steps}; same actions at init: {same}"
+    )
     base = statistics.median(times["full masked pass"])
     for name, ts in times.items():
         med = statistics.median(ts)

@@ -98,16 +98,28 @@ def main() -> None:
     policy = Policy(build("cpu"), {"resolution": SIZE}, decode=False if args.skip_latents else None)
     rows = [("in-process act()", 1, 1, bench_in_process(policy, args.requests))]
     for clients, max_batch in ((1, 1), (4, 1), (4, 4)):
-        rows.append((f"loopback server, max_batch={max_batch}", clients, max_batch,
-                     bench_server(policy, clients, args.requests, max_batch)))  # fmt: skip
+        rows.append(
+            (
+                f"loopback server, max_batch={max_batch}",
+                clients,
+                max_batch,
+                bench_server(policy, clients, args.requests, max_batch),
+            )
+        )
     base = rows[0][3]
-    print(f"cpu preset, random weights, {SIZE}x{SIZE} frames, decode={policy.decode}, {torch.get_num_threads()} "
-          f"torch thread(s), {args.requests} requests per row")  # fmt: skip
-    print(f"{'':32s} {'clients':>7s} {'p50 ms':>8s} {'p99 ms':>8s} {'req/s':>8s} {'p50 / in-proc':>14s} "
-          f"{'req/s / in-proc':>16s}")  # fmt: skip
+    print(
+        f"cpu preset, random weights, {SIZE}x{SIZE} frames, decode={policy.decode}, {torch.get_num_threads()} "
+        f"torch thread(s), {args.requests} requests per row"
+    )
+    print(
+        f"{'':32s} {'clients':>7s} {'p50 ms':>8s} {'p99 ms':>8s} {'req/s':>8s} {'p50 / in-proc':>14s} "
+        f"{'req/s / in-proc':>16s}"
+    )
     for name, clients, _, r in rows:
-        print(f"{name:32s} {clients:7d} {r['p50']:8.2f} {r['p99']:8.2f} {r['rps']:8.1f} "
-              f"{r['p50'] / base['p50']:13.2f}x {r['rps'] / base['rps']:15.2f}x")  # fmt: skip
+        print(
+            f"{name:32s} {clients:7d} {r['p50']:8.2f} {r['p99']:8.2f} {r['rps']:8.1f} "
+            f"{r['p50'] / base['p50']:13.2f}x {r['rps'] / base['rps']:15.2f}x"
+        )
 
 
 if __name__ == "__main__":

@@ -209,8 +209,9 @@ def model_flops(stage: Stage, steps: int, precision: str = "fp32") -> float:
     return counter.get_total_flops() / steps
 
 
-def matmul_peak(n: int = 2048, reps: int = 5, dtype: torch.dtype = torch.float32, device: torch.device = CPU,
-                per_rep: int = 1) -> float:  # fmt: skip
+def matmul_peak(
+    n: int = 2048, reps: int = 5, dtype: torch.dtype = torch.float32, device: torch.device = CPU, per_rep: int = 1
+) -> float:
     """Best dense matmul rate (FLOP/s) over `reps` timings of `per_rep` n x n x n products."""
     a, b = torch.randn(n, n, dtype=dtype, device=device), torch.randn(n, n, dtype=dtype, device=device)
     torch.mm(a, b)  # warm-up
@@ -225,8 +226,14 @@ def matmul_peak(n: int = 2048, reps: int = 5, dtype: torch.dtype = torch.float32
     return best
 
 
-def bench(stage: Stage, steps: int, warmup: int = 3, flop_steps: int = 3, precision: str = "fp32",
-          deadline: float | None = None) -> dict:  # fmt: skip
+def bench(
+    stage: Stage,
+    steps: int,
+    warmup: int = 3,
+    flop_steps: int = 3,
+    precision: str = "fp32",
+    deadline: float | None = None,
+) -> dict:
     """Median step time, samples/s and model FLOPs of `stage` on the device its model is on.
     `deadline` (a time.perf_counter() value) ends the timed steps early, after at least one."""
     device = next(stage.model.parameters()).device
@@ -245,9 +252,17 @@ def bench(stage: Stage, steps: int, warmup: int = 3, flop_steps: int = 3, precis
             break
     dt = statistics.median(times)  # the machine is shared: the median resists other jobs' bursts
     trainable = sum(p.numel() for p in stage.model.parameters() if p.requires_grad)
-    return {"name": stage.name, "params_M": trainable / 1e6, "step_ms": dt * 1e3, "steps_timed": len(times),
-            "samples_s": len(stage.batch["rgb"]) / dt, "gflop": flops / 1e9, "flops_s": flops / dt,
-            "fused_adamw": bool(opt.defaults.get("fused")), "last_loss": float(loss)}  # fmt: skip
+    return {
+        "name": stage.name,
+        "params_M": trainable / 1e6,
+        "step_ms": dt * 1e3,
+        "steps_timed": len(times),
+        "samples_s": len(stage.batch["rgb"]) / dt,
+        "gflop": flops / 1e9,
+        "flops_s": flops / dt,
+        "fused_adamw": bool(opt.defaults.get("fused")),
+        "last_loss": float(loss),
+    }
 
 
 MATMUL_OPS = ("aten::mm", "aten::addmm", "aten::bmm", "aten::baddbmm", "aten::_scaled_dot_product_flash_attention")
@@ -266,9 +281,11 @@ def profile(stage: Stage, flops: float, steps: int = 3, top: int = 12) -> str:
     total = sum(e.self_cpu_time_total for e in events)  # us
     phases = {e.key: e.cpu_time_total for e in events if e.key.startswith("phase: ")}
     matmul = sum(e.self_cpu_time_total for e in events if e.key.startswith(MATMUL_OPS))
-    lines = ["  ".join(f"{k.removeprefix('phase: ')} {v / steps / 1e3:.0f} ms" for k, v in phases.items()) + " per step",
-             f"matmul + attention kernels: {matmul / total:.0%} of CPU time, running at "
-             f"{flops * steps / (matmul / 1e6) / 1e9:.1f} GFLOP/s; the rest is elementwise / memory-bound work"]  # fmt: skip
+    lines = [
+        "  ".join(f"{k.removeprefix('phase: ')} {v / steps / 1e3:.0f} ms" for k, v in phases.items()) + " per step",
+        f"matmul + attention kernels: {matmul / total:.0%} of CPU time, running at "
+        f"{flops * steps / (matmul / 1e6) / 1e9:.1f} GFLOP/s; the rest is elementwise / memory-bound work",
+    ]
     table = events.table(sort_by="self_cpu_time_total", row_limit=top, max_name_column_width=44)
     return "\n".join(lines) + "\n" + table
 
@@ -285,9 +302,14 @@ def main() -> None:
     p.add_argument("--batch-size", type=int, default=64)
     p.add_argument("--steps", type=int, default=10, help="timed steps per stage (after 3 warm-up steps)")
     p.add_argument("--no-profile", action="store_true", help="skip the torch.profiler table")
-    p.add_argument("--feature-cache", metavar="PRESET", nargs="?", const="paper",
-                   help="instead: stages 1-2 of a frozen-encoder preset (default paper) with the frozen encoder "
-                        "run every step vs reading cached features (ratio)")  # fmt: skip
+    p.add_argument(
+        "--feature-cache",
+        metavar="PRESET",
+        nargs="?",
+        const="paper",
+        help="instead: stages 1-2 of a frozen-encoder preset (default paper) with the frozen encoder "
+        "run every step vs reading cached features (ratio)",
+    )
     args = p.parse_args()
     torch.set_num_threads(args.threads)
     if args.feature_cache:
@@ -296,13 +318,19 @@ def main() -> None:
     peak = matmul_peak()
     rows = [bench(make(args.preset, args.batch_size), args.steps) for make in (stage1, stage2, stage3)]
     peak = max(peak, matmul_peak())  # again after the stages: the machine is shared, keep the best
-    print(f"training steps, preset {args.preset}, batch {args.batch_size}, {torch.get_num_threads()} threads, "
-          f"median of {args.steps} steps; dense fp32 matmul peak {peak / 1e9:.1f} GFLOP/s (2048^3 torch.mm, best)")  # fmt: skip
-    print(f"{'stage':20s} {'trainable':>10s} {'step ms':>8s} {'samples/s':>10s} {'GFLOP/step':>11s} "
-          f"{'GFLOP/s':>8s} {'MFU':>6s}")  # fmt: skip
+    print(
+        f"training steps, preset {args.preset}, batch {args.batch_size}, {torch.get_num_threads()} threads, "
+        f"median of {args.steps} steps; dense fp32 matmul peak {peak / 1e9:.1f} GFLOP/s (2048^3 torch.mm, best)"
+    )
+    print(
+        f"{'stage':20s} {'trainable':>10s} {'step ms':>8s} {'samples/s':>10s} {'GFLOP/step':>11s} "
+        f"{'GFLOP/s':>8s} {'MFU':>6s}"
+    )
     for r in rows:
-        print(f"{r['name']:20s} {r['params_M']:9.2f}M {r['step_ms']:8.1f} {r['samples_s']:10.1f} {r['gflop']:11.2f} "
-              f"{r['flops_s'] / 1e9:8.1f} {r['flops_s'] / peak:6.1%}")  # fmt: skip
+        print(
+            f"{r['name']:20s} {r['params_M']:9.2f}M {r['step_ms']:8.1f} {r['samples_s']:10.1f} {r['gflop']:11.2f} "
+            f"{r['flops_s'] / 1e9:8.1f} {r['flops_s'] / peak:6.1%}"
+        )
     print("target: MFU >= 40% for the GPT stages at batch 64 (or the profile below explaining the gap)")
     if not args.no_profile:
         worst = min(rows[1:], key=lambda r: r["flops_s"])
@@ -313,16 +341,24 @@ def main() -> None:
 
 def print_feature_cache(preset: str, b: int, steps: int) -> None:
     rows = feature_cache_rows(preset, b, steps)
-    print(f"frozen-encoder feature cache, preset {preset}, batch {b}, {torch.get_num_threads()} threads, "
-          f"median of {steps} steps, both variants in this run")  # fmt: skip
-    print(f"{'stage':16s} {'encoder ms':>11s} {'cached ms':>10s} {'ratio':>6s} {'GFLOP enc':>10s} "
-          f"{'GFLOP cached':>13s} {'FLOP ratio':>10s}")  # fmt: skip
+    print(
+        f"frozen-encoder feature cache, preset {preset}, batch {b}, {torch.get_num_threads()} threads, "
+        f"median of {steps} steps, both variants in this run"
+    )
+    print(
+        f"{'stage':16s} {'encoder ms':>11s} {'cached ms':>10s} {'ratio':>6s} {'GFLOP enc':>10s} "
+        f"{'GFLOP cached':>13s} {'FLOP ratio':>10s}"
+    )
     for full, cached in rows:
-        print(f"{full['name']:16s} {full['step_ms']:11.0f} {cached['step_ms']:10.0f} "
-              f"{full['step_ms'] / cached['step_ms']:5.2f}x {full['gflop']:10.1f} {cached['gflop']:13.1f} "
-              f"{full['gflop'] / cached['gflop']:9.2f}x")  # fmt: skip
-    print("target: >= 3x faster stage-1 steps with the cache. The FLOP ratio is the ceiling: the frozen "
-          "encoder's forward is all the cache removes; the trainable parts still run forward + backward")
+        print(
+            f"{full['name']:16s} {full['step_ms']:11.0f} {cached['step_ms']:10.0f} "
+            f"{full['step_ms'] / cached['step_ms']:5.2f}x {full['gflop']:10.1f} {cached['gflop']:13.1f} "
+            f"{full['gflop'] / cached['gflop']:9.2f}x"
+        )
+    print(
+        "target: >= 3x faster stage-1 steps with the cache. The FLOP ratio is the ceiling: the frozen "
+        "encoder's forward is all the cache removes; the trainable parts still run forward + backward"
+    )
 
 
 if __name__ == "__main__":

@@ -23,8 +23,15 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 warnings.filterwarnings("ignore", message="Constant", category=UserWarning)  # the Meta-World experts' gains
 
 
-def run_episode(broker, env, seed: int, instruction: str, max_steps: int, image_key: str = "observation/image",
-                prompt_key: str = "prompt") -> tuple[bool, int]:  # fmt: skip
+def run_episode(
+    broker,
+    env,
+    seed: int,
+    instruction: str,
+    max_steps: int,
+    image_key: str = "observation/image",
+    prompt_key: str = "prompt",
+) -> tuple[bool, int]:
     """One episode on `env` from layout `seed` -> (success, steps executed)."""
     broker.reset()
     env.reset(seed)
@@ -37,9 +44,18 @@ def run_episode(broker, env, seed: int, instruction: str, max_steps: int, image_
     return False, max_steps
 
 
-def run(client, task: str, episodes: int, max_steps: int = 250, seed: int = 0, camera: str | None = None,
-        resolution: int | None = None, actions_per_query: int | None = None, instructions: str = "train",
-        env_cls=None) -> list[dict]:  # fmt: skip
+def run(
+    client,
+    task: str,
+    episodes: int,
+    max_steps: int = 250,
+    seed: int = 0,
+    camera: str | None = None,
+    resolution: int | None = None,
+    actions_per_query: int | None = None,
+    instructions: str = "train",
+    env_cls=None,
+) -> list[dict]:
     """`episodes` episodes of `task` through `client` -> [{"episode", "seed", "success", "steps"}, ...].
     `camera` / `resolution` None: the camera the served policy was trained on (its metadata's `camera`)."""
     from unilact.eval.rollout import episode_instruction, eval_seed
@@ -55,8 +71,9 @@ def run(client, task: str, episodes: int, max_steps: int = 250, seed: int = 0, c
     try:
         for i in range(episodes):
             s = eval_seed(seed, task, i)
-            ok, steps = run_episode(broker, env, s, episode_instruction(task, instructions, i), max_steps, image_key,
-                                    prompt_key)  # fmt: skip
+            ok, steps = run_episode(
+                broker, env, s, episode_instruction(task, instructions, i), max_steps, image_key, prompt_key
+            )
             results.append({"episode": i, "seed": s, "success": ok, "steps": steps})
     finally:
         env.close()
@@ -68,12 +85,16 @@ def frames_camera(metadata: dict, camera: str | None, resolution: int | None) ->
     A camera other than the policy's is named; a policy that records none needs them given."""
     trained = metadata.get("camera")
     if trained is None and (camera is None or resolution is None):
-        raise SystemExit("the served policy records no camera (trained before it was recorded, or not by "
-                         "`unilact collect` data); pass --camera and --resolution")  # fmt: skip
+        raise SystemExit(
+            "the served policy records no camera (trained before it was recorded, or not by "
+            "`unilact collect` data); pass --camera and --resolution"
+        )
     camera, resolution = camera or trained["name"], resolution or trained["resolution"]
     if trained and (camera, resolution) != (trained["name"], trained["resolution"]):
-        print(f"note: the policy was trained on {trained['name']} frames at {trained['resolution']} px; this loop "
-              f"renders {camera} at {resolution} px")  # fmt: skip
+        print(
+            f"note: the policy was trained on {trained['name']} frames at {trained['resolution']} px; this loop "
+            f"renders {camera} at {resolution} px"
+        )
     return camera, resolution
 
 
@@ -89,8 +110,12 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--max-steps", type=int, default=250)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--camera", default=None, help="Meta-World camera (default: the policy's training camera)")
-    p.add_argument("--resolution", type=int, default=None,
-                   help="camera frame size (default: the policy's training camera's; the server resizes)")
+    p.add_argument(
+        "--resolution",
+        type=int,
+        default=None,
+        help="camera frame size (default: the policy's training camera's; the server resizes)",
+    )
     p.add_argument("--actions-per-query", type=int, default=None, help="actions executed per chunk (default: all)")
     p.add_argument("--compare", action="store_true", help="with --policy: also run in-process `evaluate`")
     args = p.parse_args(argv)
@@ -109,24 +134,47 @@ def main(argv: list[str] | None = None) -> None:
         with PolicyClient(args.host, args.port, args.api_key, wait_s=30.0) as client:
             print(f"connected to ws://{args.host}:{args.port}: {client.metadata}")
             camera, resolution = frames_camera(client.metadata, args.camera, args.resolution)
-            results = run(client, args.task, args.episodes, args.max_steps, args.seed, camera=camera,
-                          resolution=resolution, actions_per_query=args.actions_per_query)  # fmt: skip
+            results = run(
+                client,
+                args.task,
+                args.episodes,
+                args.max_steps,
+                args.seed,
+                camera=camera,
+                resolution=resolution,
+                actions_per_query=args.actions_per_query,
+            )
         for r in results:
-            print(f"episode {r['episode']} (seed {r['seed']}): {'success' if r['success'] else 'failure'} "
-                  f"after {r['steps']} steps")  # fmt: skip
+            print(
+                f"episode {r['episode']} (seed {r['seed']}): {'success' if r['success'] else 'failure'} "
+                f"after {r['steps']} steps"
+            )
         print(f"remote robot loop: {sum(r['success'] for r in results)}/{len(results)} successes on {args.task}")
         if args.compare and policy is not None:
             from unilact.eval.rollout import evaluate
 
             with tempfile.TemporaryDirectory() as out:
-                res = evaluate(policy, [args.task], out, args.episodes, max_steps=args.max_steps, seed=args.seed,
-                               execute=args.actions_per_query, videos_per_task=0, camera=camera,
-                               resolution=resolution, progress=False)  # fmt: skip
+                res = evaluate(
+                    policy,
+                    [args.task],
+                    out,
+                    args.episodes,
+                    max_steps=args.max_steps,
+                    seed=args.seed,
+                    execute=args.actions_per_query,
+                    videos_per_task=0,
+                    camera=camera,
+                    resolution=resolution,
+                    progress=False,
+                )
             task = res["tasks"][args.task]
             same = [(e["success"], e["steps"]) for e in task["per_episode"]] == [
-                (r["success"], r["steps"]) for r in results]  # fmt: skip
-            print(f"in-process evaluate:  {task['successes']}/{task['episodes']} successes "
-                  f"(per-episode success and steps identical: {same})")  # fmt: skip
+                (r["success"], r["steps"]) for r in results
+            ]
+            print(
+                f"in-process evaluate:  {task['successes']}/{task['episodes']} successes "
+                f"(per-episode success and steps identical: {same})"
+            )
     finally:
         if server is not None:
             server.stop()

@@ -192,23 +192,37 @@ class Pipeline:
     def start(self) -> tuple[subprocess.Popen, Path]:
         self.attempts += 1
         log = self.logs / f"{self.run.name}.attempt{self.attempts}.log"
-        cmd = [sys.executable, "-m", "unilact.cli", "pipeline", "--preset", self.preset, "--out", str(self.run),
-               "--quiet"]  # fmt: skip
+        cmd = [
+            sys.executable,
+            "-m",
+            "unilact.cli",
+            "pipeline",
+            "--preset",
+            self.preset,
+            "--out",
+            str(self.run),
+            "--quiet",
+        ]
         with open(log, "wb") as f:
-            proc = subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT, env=self.env, cwd=self.run.parent,
-                                    start_new_session=True)  # fmt: skip
+            proc = subprocess.Popen(
+                cmd, stdout=f, stderr=subprocess.STDOUT, env=self.env, cwd=self.run.parent, start_new_session=True
+            )
         return proc, log
 
     def ready(self, proc: subprocess.Popen, log: Path) -> float:
         """When the attempt printed its first stage line (its imports and checks done), or ended."""
-        while proc.poll() is None and not any(STAGE_LINE.match(ln) for ln in log.read_text(errors="replace").splitlines()):
+        while proc.poll() is None and not any(
+            STAGE_LINE.match(ln) for ln in log.read_text(errors="replace").splitlines()
+        ):
             time.sleep(0.02)
         return time.monotonic()
 
     def finish(self, proc: subprocess.Popen, log: Path) -> None:
         if proc.wait() != 0:
             tail = "\n  ".join(log.read_text(errors="replace").splitlines()[-10:])
-            raise RuntimeError(f"{self.run}: attempt {self.attempts} failed (exit {proc.returncode}); {log} ends:\n  {tail}")
+            raise RuntimeError(
+                f"{self.run}: attempt {self.attempts} failed (exit {proc.returncode}); {log} ends:\n  {tail}"
+            )
 
 
 def killed_run(p: Pipeline, moments: list[float]) -> tuple[list[str], str]:
@@ -278,8 +292,11 @@ def main(argv: list[str] | None = None) -> int:
     if not args.no_snapshot:
         src, code = snapshot(out / "code")
         env["PYTHONPATH"] = os.pathsep.join([str(src), *filter(None, [env.get("PYTHONPATH")])])
-    print(f"kill test in {out}: preset {args.preset}, {args.runs} run(s) x {args.kills} SIGKILLs, seed {args.seed}, "
-          f"code {code}, OMP_NUM_THREADS={env.get('OMP_NUM_THREADS', '(unset)')}", flush=True)  # fmt: skip
+    print(
+        f"kill test in {out}: preset {args.preset}, {args.runs} run(s) x {args.kills} SIGKILLs, seed {args.seed}, "
+        f"code {code}, OMP_NUM_THREADS={env.get('OMP_NUM_THREADS', '(unset)')}",
+        flush=True,
+    )
 
     ref = Pipeline(out / "reference", args.preset, env, logs)
     proc, log = ref.start()
@@ -287,8 +304,11 @@ def main(argv: list[str] | None = None) -> int:
     ref.finish(proc, log)
     expected = time.monotonic() - t0
     want = digests(ref.run)
-    print(f"reference: {expected:.1f} s uninterrupted (from its first stage line), {len(want)} files compared "
-          f"({', '.join(want)})", flush=True)  # fmt: skip
+    print(
+        f"reference: {expected:.1f} s uninterrupted (from its first stage line), {len(want)} files compared "
+        f"({', '.join(want)})",
+        flush=True,
+    )
 
     rows, failed = [], False
     ref_left = leftovers(ref.run)
@@ -314,13 +334,23 @@ def main(argv: list[str] | None = None) -> int:
         rows.append((f"killed-{r}", "; ".join(hits), f"{len(same)}/{len(names)}", _left(left)))
         for n in names:
             if n not in same:
-                why = ("missing" if n not in got else "absent from the reference" if n not in want
-                       else "; ".join(eval_differences(ref.run, p.run, n)[:5]) if n.endswith(".json") else "bytes differ")  # fmt: skip
+                why = (
+                    "missing"
+                    if n not in got
+                    else "absent from the reference"
+                    if n not in want
+                    else "; ".join(eval_differences(ref.run, p.run, n)[:5])
+                    if n.endswith(".json")
+                    else "bytes differ"
+                )
                 print(f"killed-{r}: {n} differs from the reference: {why}", flush=True)
         resumed, cleaned = len(RESUMED.findall(text)), len(CLEANED.findall(text))
-        print(f"killed-{r}: {len(hits) - missed} kills, {len(same)}/{len(names)} identical, {len(left)} leftovers; "
-              f"{p.attempts} attempts: {resumed} resumed a training run from its checkpoint, {cleaned} cleaned "
-              "temporaries a kill had left", flush=True)  # fmt: skip
+        print(
+            f"killed-{r}: {len(hits) - missed} kills, {len(same)}/{len(names)} identical, {len(left)} leftovers; "
+            f"{p.attempts} attempts: {resumed} resumed a training run from its checkpoint, {cleaned} cleaned "
+            "temporaries a kill had left",
+            flush=True,
+        )
 
     print()
     print("| run | kills (moment on the work clock: stage hit) | identical hashes | leftovers |")

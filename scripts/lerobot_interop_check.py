@@ -33,8 +33,14 @@ def reference(root: Path, out: Path) -> None:
         rgb.append(ep.rgb)
         depth_mm.append(np.round(ep.depth * 1000.0).astype(np.uint16))
         instructions += [ep.instruction] * len(ep)
-    np.savez(out, rgb=np.concatenate(rgb), depth_mm=np.concatenate(depth_mm), instructions=np.array(instructions),
-             rgb_key=ds.rgb_key, depth_key=ds.depth_key)  # fmt: skip
+    np.savez(
+        out,
+        rgb=np.concatenate(rgb),
+        depth_mm=np.concatenate(depth_mm),
+        instructions=np.array(instructions),
+        rgb_key=ds.rgb_key,
+        depth_key=ds.depth_key,
+    )
     print(f"reference: unilact read {len(ds)} episodes, {ds.num_frames} frames of {root}")
 
 
@@ -53,8 +59,10 @@ def check(root: Path, ref_path: Path) -> None:
     unit = info["features"][depth_key]["info"]["depth_unit"]
     t0 = time.perf_counter()
     ds = open_lerobot(root)
-    print(f"check: lerobot-dataset {md.version('lerobot-dataset')}, torch {md.version('torch')}, "
-          f"torchcodec {md.version('torchcodec')}; video backend {ds.video_backend}")  # fmt: skip
+    print(
+        f"check: lerobot-dataset {md.version('lerobot-dataset')}, torch {md.version('torch')}, "
+        f"torchcodec {md.version('torchcodec')}; video backend {ds.video_backend}"
+    )
     assert len(ds) == len(ref["rgb"]) == info["total_frames"], (len(ds), len(ref["rgb"]), info["total_frames"])
 
     rgb_err, depth_err, depth_values, tasks = 0, 0, [], set()
@@ -74,8 +82,10 @@ def check(root: Path, ref_path: Path) -> None:
         assert task == ref["instructions"][i], f"frame {i}: task {task!r} != instruction {ref['instructions'][i]!r}"
         tasks.add(task)
     wall = time.perf_counter() - t0
-    print(f"check: {len(ds)} frames through LeRobotDataset.__getitem__ in {wall:.1f} s; "
-          f"{rgb_key} {dtypes['rgb']}, {depth_key} {dtypes['depth']}")  # fmt: skip
+    print(
+        f"check: {len(ds)} frames through LeRobotDataset.__getitem__ in {wall:.1f} s; "
+        f"{rgb_key} {dtypes['rgb']}, {depth_key} {dtypes['depth']}"
+    )
     print(f"check: RGB max |LeRobot - unilact| = {rgb_err}/255; depth max |LeRobot - unilact| = {depth_err} mm")
     assert rgb_err <= 1, f"RGB differs by up to {rgb_err}/255"
     assert depth_err == 0, f"depth differs by up to {depth_err} mm"
@@ -83,19 +93,25 @@ def check(root: Path, ref_path: Path) -> None:
 
     values = np.concatenate(depth_values).astype(np.float64)
     st = {k: float(np.asarray(v).reshape(-1)[0]) for k, v in ds.meta.stats[depth_key].items()}
-    print(f"check: info.json depth_unit {unit!r}; stats.json {depth_key}: min {st['min']:.0f} max {st['max']:.0f} "
-          f"mean {st['mean']:.1f} std {st['std']:.1f}; valid depth LeRobot returned: min {values.min():.0f} "
-          f"max {values.max():.0f} mean {values.mean():.1f} std {values.std():.1f}")  # fmt: skip
+    print(
+        f"check: info.json depth_unit {unit!r}; stats.json {depth_key}: min {st['min']:.0f} max {st['max']:.0f} "
+        f"mean {st['mean']:.1f} std {st['std']:.1f}; valid depth LeRobot returned: min {values.min():.0f} "
+        f"max {values.max():.0f} mean {values.mean():.1f} std {values.std():.1f}"
+    )
     normalised = (values - st["mean"]) / st["std"]
-    print(f"check: depth normalised with stats.json (LeRobot's MEAN_STD): mean {normalised.mean():+.3f}, "
-          f"std {normalised.std():.3f}")  # fmt: skip
+    print(
+        f"check: depth normalised with stats.json (LeRobot's MEAN_STD): mean {normalised.mean():+.3f}, "
+        f"std {normalised.std():.3f}"
+    )
     assert unit == "mm", f"info.json declares depth_unit {unit!r}; this check knows mm"
     assert st["min"] >= values.min() - 1 and st["max"] <= values.max() + 1, "depth stats outside the stored values"
     assert abs(normalised.mean()) < 0.1 and 0.8 < normalised.std() < 1.2, "depth stats are not in the stored unit"
     missing = sorted(set(ds.meta.features) - set(ds.meta.stats))
     assert not missing, f"stats.json lacks {missing}"
-    print(f"check: stats.json has all {len(ds.meta.features)} features (next.success mean "
-          f"{float(ds.meta.stats['next.success']['mean'][0]):.4f})")  # fmt: skip
+    print(
+        f"check: stats.json has all {len(ds.meta.features)} features (next.success mean "
+        f"{float(ds.meta.stats['next.success']['mean'][0]):.4f})"
+    )
     control_old_tasks_layout(root)
     print("check: all assertions passed")
 
@@ -107,9 +123,13 @@ def doctor(root: Path, report_path: Path) -> None:
     shorter than ACT's chunk, a gripper action held at 1), listed but not failed on."""
     report = json.loads(report_path.read_text())
     flagged = [(c["name"], m) for c in report["checks"] for m in c["messages"] if m["severity"] in ("WARN", "FAIL")]
-    ours = [(n, m["message"]) for n, m in flagged if any(w in m["message"].lower() for w in ("stats", "task", "info.json"))]
+    ours = [
+        (n, m["message"]) for n, m in flagged if any(w in m["message"].lower() for w in ("stats", "task", "info.json"))
+    ]
     by_check = {c["name"]: c["severity"] for c in report["checks"]}
-    print(f"doctor: lerobot-doctor {report['version']} on {root}: " + ", ".join(f"{k} {v}" for k, v in by_check.items()))
+    print(
+        f"doctor: lerobot-doctor {report['version']} on {root}: " + ", ".join(f"{k} {v}" for k, v in by_check.items())
+    )
     print(f"doctor: {len(flagged)} warnings, none about metadata or statistics" if not ours else f"doctor: {ours}")
     assert by_check.get("Metadata & Format Compliance") == "PASS", by_check
     assert not ours, f"lerobot-doctor flags the metadata: {ours}"
@@ -126,8 +146,9 @@ def control_old_tasks_layout(root: Path) -> None:
         plain = pa.table({"task_index": tasks.column("task_index"), "task": tasks.column("task")})
         pq.write_table(plain, copy / "meta/tasks.parquet")
         task = open_lerobot(copy)[0]["task"]
-    print(f"check: control, old plain-column tasks.parquet: the same reader returns task={task!r} "
-          f"({type(task).__name__})")  # fmt: skip
+    print(
+        f"check: control, old plain-column tasks.parquet: the same reader returns task={task!r} ({type(task).__name__})"
+    )
     assert not isinstance(task, str), "the control should reproduce the integer task of the old layout"
 
 

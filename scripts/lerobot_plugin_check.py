@@ -94,8 +94,10 @@ def check_labels(run: str, dataset: str, n: int = 64) -> int:
     policy.train()
     _, logs = policy.forward(batch)
     latent = {k: round(float(v), 4) for k, v in logs.items() if k.startswith(("ce_", "acc_"))}
-    print(f"labels: H={cfg.lam_offset}, {int(valid.sum())}/{n} frames labelled; {same}/{total} (frame, code) labels "
-          f"equal the cache's; forward's latent terms {latent}")  # fmt: skip
+    print(
+        f"labels: H={cfg.lam_offset}, {int(valid.sum())}/{n} frames labelled; {same}/{total} (frame, code) labels "
+        f"equal the cache's; forward's latent terms {latent}"
+    )
     return 0 if latent and same == total else 1
 
 
@@ -107,8 +109,10 @@ def check_eval(eval_dir: str) -> int:
         ok = t["metrics"]["successes"]
         parts.append(f"{t['task_group']} {sum(ok)}/{len(ok)}")
     overall = info["overall"]
-    print(f"eval: pc_success {overall['pc_success']:.1f} over {overall['n_episodes']} episodes ({', '.join(parts)}); "
-          f"{overall['eval_s']:.0f} s")  # fmt: skip
+    print(
+        f"eval: pc_success {overall['pc_success']:.1f} over {overall['n_episodes']} episodes ({', '.join(parts)}); "
+        f"{overall['eval_s']:.0f} s"
+    )
     return 0
 
 
@@ -121,5 +125,11 @@ def check_names_key(log: str, key: str) -> int:
 
 if __name__ == "__main__":
     cmd, *args = sys.argv[1:]
-    fn = {"loss": check_loss, "same": check_same, "labels": check_labels, "eval": check_eval, "names-key": check_names_key}[cmd]
+    fn = {
+        "loss": check_loss,
+        "same": check_same,
+        "labels": check_labels,
+        "eval": check_eval,
+        "names-key": check_names_key,
+    }[cmd]
     sys.exit(fn(*[int(a) if a.isdigit() else a for a in args]))

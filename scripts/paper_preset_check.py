@@ -55,9 +55,19 @@ def save_mae_vit_large(path: Path) -> Path:
     from transformers import ViTMAEConfig, ViTMAEForPreTraining
 
     torch.manual_seed(0)
-    config = ViTMAEConfig(hidden_size=1024, num_hidden_layers=24, num_attention_heads=16, intermediate_size=4096,
-                          image_size=224, patch_size=16, decoder_hidden_size=512, decoder_num_hidden_layers=8,
-                          decoder_num_attention_heads=16, decoder_intermediate_size=2048, mask_ratio=0.75)  # fmt: skip
+    config = ViTMAEConfig(
+        hidden_size=1024,
+        num_hidden_layers=24,
+        num_attention_heads=16,
+        intermediate_size=4096,
+        image_size=224,
+        patch_size=16,
+        decoder_hidden_size=512,
+        decoder_num_hidden_layers=8,
+        decoder_num_attention_heads=16,
+        decoder_intermediate_size=2048,
+        mask_ratio=0.75,
+    )
     ViTMAEForPreTraining(config).save_pretrained(path)
     return path
 
@@ -77,8 +87,18 @@ def save_t5_base(path: Path, sentences: list[str]) -> Path:
     tok.pre_tokenizer = pre_tokenizers.Whitespace()
     tok.post_processor = processors.TemplateProcessing(single="$A </s>", special_tokens=[("</s>", 1)])
     fast = PreTrainedTokenizerFast(tokenizer_object=tok, unk_token="<unk>", pad_token="<pad>", eos_token="</s>")
-    config = T5Config(vocab_size=32128, d_model=768, d_kv=64, d_ff=3072, num_layers=12, num_heads=12,
-                      feed_forward_proj="relu", pad_token_id=0, eos_token_id=1, decoder_start_token_id=0)  # fmt: skip
+    config = T5Config(
+        vocab_size=32128,
+        d_model=768,
+        d_kv=64,
+        d_ff=3072,
+        num_layers=12,
+        num_heads=12,
+        feed_forward_proj="relu",
+        pad_token_id=0,
+        eos_token_id=1,
+        decoder_start_token_id=0,
+    )
     T5ForConditionalGeneration(config).save_pretrained(path)
     fast.save_pretrained(path)
     return path
@@ -142,8 +162,12 @@ def feature_sizes(cache: Path) -> dict:
     out = {}
     for npy in sorted(cache.glob("features/*/*.npy")):
         arr = np.load(npy, mmap_mode="r")
-        out[npy.stem] = {"mb_per_frame": npy.stat().st_size / len(arr) / 1e6, "shape": list(arr.shape[1:]),
-                         "dtype": str(arr.dtype), "frames": len(arr)}  # fmt: skip
+        out[npy.stem] = {
+            "mb_per_frame": npy.stat().st_size / len(arr) / 1e6,
+            "shape": list(arr.shape[1:]),
+            "dtype": str(arr.dtype),
+            "frames": len(arr),
+        }
     return out
 
 
@@ -177,14 +201,21 @@ class Check:
 
     def __init__(self, work: Path, threads: int, say=print):
         self.work, self.say = work, say
-        self.env = {**os.environ, "OMP_NUM_THREADS": str(threads), "MKL_NUM_THREADS": str(threads),
-                    "PYTHONPATH": os.pathsep.join([str(ROOT / "src"), os.environ.get("PYTHONPATH", "")]),
-                    "HF_HUB_OFFLINE": "1", "TRANSFORMERS_OFFLINE": "1", "PYTHONUNBUFFERED": "1"}  # fmt: skip
+        self.env = {
+            **os.environ,
+            "OMP_NUM_THREADS": str(threads),
+            "MKL_NUM_THREADS": str(threads),
+            "PYTHONPATH": os.pathsep.join([str(ROOT / "src"), os.environ.get("PYTHONPATH", "")]),
+            "HF_HUB_OFFLINE": "1",
+            "TRANSFORMERS_OFFLINE": "1",
+            "PYTHONUNBUFFERED": "1",
+        }
         self.stages: list[Stage] = []
         (work / "logs").mkdir(parents=True, exist_ok=True)
         probe = "import torch; print('cuda' if torch.cuda.is_available() else 'cpu')"
-        self.device = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, env=self.env,
-                                     check=True).stdout.strip()  # fmt: skip (the stages train there too)
+        self.device = subprocess.run(
+            [sys.executable, "-c", probe], capture_output=True, text=True, env=self.env, check=True
+        ).stdout.strip()  # the stages train there too
 
     def cli(self, preset: str, name: str, *args: str, run: Path | None = None) -> Stage:
         cmd = [sys.executable, "-m", "unilact.cli", *args]
@@ -210,8 +241,15 @@ class Check:
 def train_overrides(steps: int, sections=("lam_train", "pretrain", "finetune")) -> list[str]:
     """Step counts, batch sizes, evaluation size and intervals only (plus fp32): everything else
     stays the preset's. Evaluated and saved once, at the last step; logged every step."""
-    keys = {"steps": steps, "batch_size": BATCH, "eval_every": steps, "ckpt_every": steps, "log_every": 1,
-            "eval_samples": EVAL_SAMPLES, "precision": "fp32"}  # fmt: skip
+    keys = {
+        "steps": steps,
+        "batch_size": BATCH,
+        "eval_every": steps,
+        "ckpt_every": steps,
+        "log_every": 1,
+        "eval_samples": EVAL_SAMPLES,
+        "precision": "fp32",
+    }
     return [f"{s}.{k}={v}" for s in sections for k, v in keys.items()]
 
 
@@ -250,9 +288,24 @@ def serve_once(check: Check, preset: str, policy: Path, instruction: str) -> dic
     log = check.work / "logs" / f"{preset}-serve.log"
     t0 = time.perf_counter()
     with log.open("w") as f:
-        server = subprocess.Popen([sys.executable, "-m", "unilact.cli", "serve", "--policy", str(policy), "--port",
-                                   str(port), "--device", check.device], stdout=f, stderr=subprocess.STDOUT,
-                                  env=check.env, cwd=ROOT)  # fmt: skip
+        server = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "unilact.cli",
+                "serve",
+                "--policy",
+                str(policy),
+                "--port",
+                str(port),
+                "--device",
+                check.device,
+            ],
+            stdout=f,
+            stderr=subprocess.STDOUT,
+            env=check.env,
+            cwd=ROOT,
+        )
     try:
         _, result = check.python(preset, "client", CLIENT_SNIPPET.format(port=port, instruction=instruction))
     finally:
@@ -260,16 +313,24 @@ def serve_once(check: Check, preset: str, policy: Path, instruction: str) -> dic
         _, _, usage = os.wait4(server.pid, 0)
     stage = Stage(preset, "serve", time.perf_counter() - t0, usage.ru_maxrss / 1024, extra=result)
     check.stages.append(stage)
-    check.say(f"  {preset:12s} {'serve':10s} {stage.seconds:7.1f} s, peak RSS {stage.peak_rss_mb / 1024:5.2f} GB"
-              " (server, until stopped)")  # fmt: skip
+    check.say(
+        f"  {preset:12s} {'serve':10s} {stage.seconds:7.1f} s, peak RSS {stage.peak_rss_mb / 1024:5.2f} GB"
+        " (server, until stopped)"
+    )
     return result
 
 
 def parameters(check: Check, run: Path | None, preset: str | None = None) -> dict:
     """`unilact info` of a preset or a trained policy, its M-parameter figures parsed."""
     args = ["--policy", str(run)] if run else ["--preset", preset]
-    out = subprocess.run([sys.executable, "-m", "unilact.cli", "info", *args], capture_output=True, text=True,
-                         env=check.env, cwd=ROOT, check=True).stdout  # fmt: skip
+    out = subprocess.run(
+        [sys.executable, "-m", "unilact.cli", "info", *args],
+        capture_output=True,
+        text=True,
+        env=check.env,
+        cwd=ROOT,
+        check=True,
+    ).stdout
     figures = [float(x) for x in re.findall(r"([\d.]+) M trainable", out)]
     frozen = [float(x) for x in re.findall(r"([\d.]+) M frozen", out)]
     return {"text": out.strip(), "trainable_m": figures, "frozen_m": frozen}
@@ -304,8 +365,10 @@ def report_times(t: dict, pairs: int, train_pairs: int) -> dict:
     Before: the last evaluation, the report and the probe's two passes each ran the frozen encoder
     and the decoders. Now: the first two read cached features; the probe runs no decoder."""
     probe = train_pairs + min(pairs, train_pairs // 2)
-    return {"before_s": (2 * pairs + probe) * t["encoder_recon_s_per_pair"],
-            "after_s": 2 * pairs * t["cached_recon_s_per_pair"] + probe * t["cached_codes_s_per_pair"]}  # fmt: skip
+    return {
+        "before_s": (2 * pairs + probe) * t["encoder_recon_s_per_pair"],
+        "after_s": 2 * pairs * t["cached_recon_s_per_pair"] + probe * t["cached_codes_s_per_pair"],
+    }
 
 
 def feature_seconds(log: Path) -> dict:
@@ -331,74 +394,218 @@ def run_check(work: str | Path, threads: int = 2, say=print) -> dict:
     t0 = time.perf_counter()
     mae, t5 = work / "ckpt" / "vit-mae-large", work / "ckpt" / "t5-base"
     # in a child process: this one stays small, so the children it forks start small (their peak RSS is ours)
-    build = (f"import sys; sys.path[:0] = [{str(ROOT / 'scripts')!r}, {str(ROOT / 'tests')!r}]; import paper_preset_check as c; "
-             f"from pathlib import Path; c.save_mae_vit_large(Path({str(mae)!r})); "
-             f"c.save_t5_base(Path({str(t5)!r}), c.instruction_sentences()); print('{{}}')")  # fmt: skip
+    build = (
+        f"import sys; sys.path[:0] = [{str(ROOT / 'scripts')!r}, {str(ROOT / 'tests')!r}]; import paper_preset_check as c; "
+        f"from pathlib import Path; c.save_mae_vit_large(Path({str(mae)!r})); "
+        f"c.save_t5_base(Path({str(t5)!r}), c.instruction_sentences()); print('{{}}')"
+    )
     check.python("setup", "checkpoints", build)
-    say(f"  checkpoints: MAE ViT-L/16 and T5-base with random weights in {time.perf_counter() - t0:.0f} s "
-        f"({sum(p.stat().st_size for p in (work / 'ckpt').rglob('*')) / 1e9:.1f} GB)")  # fmt: skip
+    say(
+        f"  checkpoints: MAE ViT-L/16 and T5-base with random weights in {time.perf_counter() - t0:.0f} s "
+        f"({sum(p.stat().st_size for p in (work / 'ckpt').rglob('*')) / 1e9:.1f} GB)"
+    )
     check.ckpt = [f"lam.mae_dir={mae}", f"policy.mae_dir={mae}", f"policy.text_dir={t5}"]
-    results: dict = {"work": str(work), "device": check.device, "threads": threads, "batch": BATCH,
-                     "eval_samples": EVAL_SAMPLES, "machine": machine()}  # fmt: skip
+    results: dict = {
+        "work": str(work),
+        "device": check.device,
+        "threads": threads,
+        "batch": BATCH,
+        "eval_samples": EVAL_SAMPLES,
+        "machine": machine(),
+    }
 
     # ---- paper: Meta-World at 224 px
     say("paper (Meta-World reach, 224 px)")
     mw, runs = work / "metaworld", work / "runs"
     p = ["--preset", "paper", *check.ckpt, *train_overrides(PAPER_STEPS)]
-    check.cli("paper", "collect", "collect", "--out", str(mw), "--tasks", "reach", "--episodes-per-task", "1",
-              "--resolution", "224", "--quiet", "collect.post_success_steps=0")  # fmt: skip
+    check.cli(
+        "paper",
+        "collect",
+        "collect",
+        "--out",
+        str(mw),
+        "--tasks",
+        "reach",
+        "--episodes-per-task",
+        "1",
+        "--resolution",
+        "224",
+        "--quiet",
+        "collect.post_success_steps=0",
+    )
     check.cli("paper", "cache", "cache", "--dataset", str(mw), "--quiet", *p)
-    lam = check.cli("paper", "train-lam", "train-lam", "--dataset", str(mw), "--out", str(runs / "lam"), *p,
-                    run=runs / "lam")  # fmt: skip (progress bars on: the feature time is read from them)
+    lam = check.cli(
+        "paper", "train-lam", "train-lam", "--dataset", str(mw), "--out", str(runs / "lam"), *p, run=runs / "lam"
+    )  # progress bars on: the feature time is read from them
     lam.extra["feature_s"] = feature_seconds(work / "logs" / "paper-train-lam.log")
     _, rep = check.python("paper", "lam-report", REPORT_SNIPPET.format(run=str(runs / "lam"), pairs=1))
     check.cli("paper", "label", "label", "--lam", str(runs / "lam"), "--dataset", str(mw), "--quiet")
-    check.cli("paper", "pretrain", "pretrain", "--lam", str(runs / "lam"), "--dataset", str(mw), "--out",
-              str(runs / "pre"), "--quiet", *p, run=runs / "pre")  # fmt: skip
-    check.cli("paper", "finetune", "finetune", "--init", str(runs / "pre"), "--dataset", str(mw), "--out",
-              str(runs / "ft"), "--quiet", *p, run=runs / "ft")  # fmt: skip
-    check.cli("paper", "eval", "eval", "--policy", str(runs / "ft"), "--out", str(runs / "eval"), "--tasks",
-              "reach", "--episodes", "1", "--quiet", *p, f"eval.max_steps={EVAL_STEPS}", "eval.videos_per_task=1")  # fmt: skip
+    check.cli(
+        "paper",
+        "pretrain",
+        "pretrain",
+        "--lam",
+        str(runs / "lam"),
+        "--dataset",
+        str(mw),
+        "--out",
+        str(runs / "pre"),
+        "--quiet",
+        *p,
+        run=runs / "pre",
+    )
+    check.cli(
+        "paper",
+        "finetune",
+        "finetune",
+        "--init",
+        str(runs / "pre"),
+        "--dataset",
+        str(mw),
+        "--out",
+        str(runs / "ft"),
+        "--quiet",
+        *p,
+        run=runs / "ft",
+    )
+    check.cli(
+        "paper",
+        "eval",
+        "eval",
+        "--policy",
+        str(runs / "ft"),
+        "--out",
+        str(runs / "eval"),
+        "--tasks",
+        "reach",
+        "--episodes",
+        "1",
+        "--quiet",
+        *p,
+        f"eval.max_steps={EVAL_STEPS}",
+        "eval.videos_per_task=1",
+    )
     instruction = "reach the red goal marker"
     _, act = check.python("paper", "act", ACT_SNIPPET.format(run=str(runs / "ft"), instruction=instruction))
     serve = serve_once(check, "paper", runs / "ft", instruction)
     frames = feature_sizes(Path(f"{mw}.cache"))
-    results["paper"] = {"features": frames, "feature_s": lam.extra["feature_s"], "act": act, "serve": serve,
-                        "lam_report": rep, "report_at_512": report_times(rep, min(512, rep["pairs"]), rep["pairs"]),
-                        "eval": {k: v for k, v in json.loads((runs / "eval" / "eval.json").read_text()).items()
-                                 if k in ("overall", "env_steps", "policy_calls", "policy_s", "wall_s")}}  # fmt: skip
+    results["paper"] = {
+        "features": frames,
+        "feature_s": lam.extra["feature_s"],
+        "act": act,
+        "serve": serve,
+        "lam_report": rep,
+        "report_at_512": report_times(rep, min(512, rep["pairs"]), rep["pairs"]),
+        "eval": {
+            k: v
+            for k, v in json.loads((runs / "eval" / "eval.json").read_text()).items()
+            if k in ("overall", "env_steps", "policy_calls", "policy_s", "wall_s")
+        },
+    }
 
     # ---- paper_calvin on a CALVIN split in the real layout
     say("paper_calvin (CALVIN split fixture, 200 px static camera)")
-    calvin = write_calvin_split(work / "calvin" / "task_ABC_D" / "training", play_episodes=CALVIN_PLAY,
-                                windows=CALVIN_WINDOWS)  # fmt: skip
+    calvin = write_calvin_split(
+        work / "calvin" / "task_ABC_D" / "training", play_episodes=CALVIN_PLAY, windows=CALVIN_WINDOWS
+    )
     c_runs = work / "runs-calvin"
     c = ["--preset", "paper_calvin", *check.ckpt, *train_overrides(STEPS)]
     check.cli("paper_calvin", "cache", "cache", "--dataset", str(calvin), "--quiet", *c)
-    check.cli("paper_calvin", "train-lam", "train-lam", "--dataset", str(calvin), "--out", str(c_runs / "lam"),
-              "--quiet", *c, run=c_runs / "lam")  # fmt: skip
+    check.cli(
+        "paper_calvin",
+        "train-lam",
+        "train-lam",
+        "--dataset",
+        str(calvin),
+        "--out",
+        str(c_runs / "lam"),
+        "--quiet",
+        *c,
+        run=c_runs / "lam",
+    )
     check.cli("paper_calvin", "label", "label", "--lam", str(c_runs / "lam"), "--dataset", str(calvin), "--quiet")
-    check.cli("paper_calvin", "pretrain", "pretrain", "--lam", str(c_runs / "lam"), "--dataset", str(calvin),
-              "--out", str(c_runs / "pre"), "--quiet", *c, run=c_runs / "pre")  # fmt: skip
-    check.cli("paper_calvin", "finetune", "finetune", "--init", str(c_runs / "pre"), "--dataset", str(calvin),
-              "--out", str(c_runs / "ft"), "--quiet", *c, run=c_runs / "ft")  # fmt: skip
+    check.cli(
+        "paper_calvin",
+        "pretrain",
+        "pretrain",
+        "--lam",
+        str(c_runs / "lam"),
+        "--dataset",
+        str(calvin),
+        "--out",
+        str(c_runs / "pre"),
+        "--quiet",
+        *c,
+        run=c_runs / "pre",
+    )
+    check.cli(
+        "paper_calvin",
+        "finetune",
+        "finetune",
+        "--init",
+        str(c_runs / "pre"),
+        "--dataset",
+        str(calvin),
+        "--out",
+        str(c_runs / "ft"),
+        "--quiet",
+        *c,
+        run=c_runs / "ft",
+    )
     c_serve = serve_once(check, "paper_calvin", c_runs / "ft", CALVIN_WINDOWS[0][3])
     results["paper_calvin"] = {"features": feature_sizes(calvin.parent / "training.cache"), "serve": c_serve}
 
     # ---- paper_oxe on an RLDS dataset, then fine-tuned on CALVIN with paper_calvin
     say("paper_oxe (RLDS fixture, 224 px) -> finetune --preset paper_calvin --init")
-    oxe = write_rlds_dataset(work / "oxe" / "fractal20220817_data" / "0.1.0", episodes=2, steps=OXE_STEPS, size=224,
-                             depth=True)  # fmt: skip
+    oxe = write_rlds_dataset(
+        work / "oxe" / "fractal20220817_data" / "0.1.0", episodes=2, steps=OXE_STEPS, size=224, depth=True
+    )
     o_runs = work / "runs-oxe"
     o = ["--preset", "paper_oxe", *check.ckpt, *train_overrides(STEPS), "data.depth_key=steps/observation/depth"]
-    check.cli("paper_oxe", "train-lam", "train-lam", "--dataset", str(oxe), "--out", str(o_runs / "lam"), "--quiet",
-              *o, run=o_runs / "lam")  # fmt: skip
-    check.cli("paper_oxe", "pretrain", "pretrain", "--lam", str(o_runs / "lam"), "--dataset", str(oxe), "--out",
-              str(o_runs / "pre"), "--quiet", *o, run=o_runs / "pre")  # fmt: skip
-    check.cli("paper_oxe", "ft-calvin", "finetune", "--init", str(o_runs / "pre"), "--dataset", str(calvin), "--out",
-              str(o_runs / "ft-calvin"), "--quiet", *c, run=o_runs / "ft-calvin")  # fmt: skip
-    results["paper_oxe"] = {"features": feature_sizes(oxe.parent / "0.1.0.cache"),
-                            "finetune_init": json.loads((o_runs / "ft-calvin" / "config.json").read_text())["init"]}  # fmt: skip
+    check.cli(
+        "paper_oxe",
+        "train-lam",
+        "train-lam",
+        "--dataset",
+        str(oxe),
+        "--out",
+        str(o_runs / "lam"),
+        "--quiet",
+        *o,
+        run=o_runs / "lam",
+    )
+    check.cli(
+        "paper_oxe",
+        "pretrain",
+        "pretrain",
+        "--lam",
+        str(o_runs / "lam"),
+        "--dataset",
+        str(oxe),
+        "--out",
+        str(o_runs / "pre"),
+        "--quiet",
+        *o,
+        run=o_runs / "pre",
+    )
+    check.cli(
+        "paper_oxe",
+        "ft-calvin",
+        "finetune",
+        "--init",
+        str(o_runs / "pre"),
+        "--dataset",
+        str(calvin),
+        "--out",
+        str(o_runs / "ft-calvin"),
+        "--quiet",
+        *c,
+        run=o_runs / "ft-calvin",
+    )
+    results["paper_oxe"] = {
+        "features": feature_sizes(oxe.parent / "0.1.0.cache"),
+        "finetune_init": json.loads((o_runs / "ft-calvin" / "config.json").read_text())["init"],
+    }
 
     # ---- parameters
     results["params"] = {
@@ -421,20 +628,25 @@ PAPER_STEPS, STEPS = 3, 2  # optimiser steps: paper's give 2 timed steps after t
 EVAL_STEPS = 10  # env steps of the closed-loop episode: 2 policy calls of a 5-action chunk
 # CALVIN: two short play episodes (inclusive frame ids), a language window in each (the rest: video)
 CALVIN_PLAY = ((358482, 358493), (358530, 358541))
-CALVIN_WINDOWS = ((358482, 358491, "open_drawer", "pull the handle to open the drawer"),
-                  (358530, 358539, "turn_on_lightbulb", "use the switch to turn on the light bulb"))  # fmt: skip
+CALVIN_WINDOWS = (
+    (358482, 358491, "open_drawer", "pull the handle to open the drawer"),
+    (358530, 358539, "turn_on_lightbulb", "use the switch to turn on the light bulb"),
+)
 OXE_STEPS = (10, 12)
 
 
 def summary(r: dict) -> str:
     lines = ["", f"== figures ({r['device']}, {r['threads']} CPU threads, fp32, batch {r['batch']}) =="]
     info = r["params"]["paper preset"]["trainable_m"]
-    lines.append(f"parameters, paper preset: stage 1 UniLARN {info[0]:.2f} M trainable (IDMs {info[1]:.2f} M, "
-                 f"FDMs {info[2]:.2f} M); stages 2-3 GPT {info[3]:.2f} M trainable vs the paper's "
-                 f"{PAPER_PARAMS_M} M ({info[3] - PAPER_PARAMS_M:+.2f} M)")  # fmt: skip
+    lines.append(
+        f"parameters, paper preset: stage 1 UniLARN {info[0]:.2f} M trainable (IDMs {info[1]:.2f} M, "
+        f"FDMs {info[2]:.2f} M); stages 2-3 GPT {info[3]:.2f} M trainable vs the paper's "
+        f"{PAPER_PARAMS_M} M ({info[3] - PAPER_PARAMS_M:+.2f} M)"
+    )
     frozen = r["params"]["paper preset"]["frozen_m"]
-    lines.append(f"  frozen: {frozen[0]:.2f} M (MAE ViT-L/16) in stage 1, {frozen[1]:.2f} M (+ T5-base encoder) "
-                 "in stages 2-3")  # fmt: skip
+    lines.append(
+        f"  frozen: {frozen[0]:.2f} M (MAE ViT-L/16) in stage 1, {frozen[1]:.2f} M (+ T5-base encoder) in stages 2-3"
+    )
     for name, p in r["params"].items():
         if name != "paper preset":
             lines.append(f"  {name}: {p['trainable_m'][0]:.2f} M trainable + {p['frozen_m'][0]:.2f} M frozen")
@@ -442,33 +654,44 @@ def summary(r: dict) -> str:
     lines.append(f"{'preset':13s} {'stage':10s} {'wall s':>8s} {'s/step':>7s} {'peak RSS GB':>12s}")
     for s in r["stages"]:
         per_step = f"{s['s_per_step']:.2f}" if s["s_per_step"] else "-"
-        lines.append(f"{s['preset']:13s} {s['name']:10s} {s['seconds']:8.1f} {per_step:>7s} "
-                     f"{s['peak_rss_mb'] / 1024:12.2f}")  # fmt: skip
+        lines.append(
+            f"{s['preset']:13s} {s['name']:10s} {s['seconds']:8.1f} {per_step:>7s} {s['peak_rss_mb'] / 1024:12.2f}"
+        )
     lines.append("")
     for preset in ("paper", "paper_calvin", "paper_oxe"):
         for m, f in r[preset]["features"].items():
-            lines.append(f"feature cache, {preset} {m}: {f['mb_per_frame']:.3f} MB per frame ({f['dtype']} "
-                         f"{' x '.join(map(str, f['shape']))}, {f['frames']} frames) vs ~{FEATURE_MB_DOC} MB stated")  # fmt: skip
+            lines.append(
+                f"feature cache, {preset} {m}: {f['mb_per_frame']:.3f} MB per frame ({f['dtype']} "
+                f"{' x '.join(map(str, f['shape']))}, {f['frames']} frames) vs ~{FEATURE_MB_DOC} MB stated"
+            )
     paper = r["paper"]
     n = next(iter(paper["features"].values()))["frames"]
     for m, sec in paper["feature_s"].items():
         lines.append(f"  computing them (paper, {m}): {sec} s for {n} frames = {sec / n:.2f} s per frame")
     rep, at = paper["lam_report"], paper["report_at_512"]
-    lines.append(f"stage-1 report per held-out pair: encoder + decoders {rep['encoder_recon_s_per_pair']} s (before), "
-                 f"cached features + decoders {rep['cached_recon_s_per_pair']} s, cached, probe (no decoder) "
-                 f"{rep['cached_codes_s_per_pair']} s")  # fmt: skip
-    lines.append(f"  the end-of-run evaluation + report on this collection's {rep['pairs']} pairs at the presets' "
-                 f"eval_samples=512: before {at['before_s'] / 60:.1f} min, now {at['after_s'] / 60:.1f} min")  # fmt: skip
+    lines.append(
+        f"stage-1 report per held-out pair: encoder + decoders {rep['encoder_recon_s_per_pair']} s (before), "
+        f"cached features + decoders {rep['cached_recon_s_per_pair']} s, cached, probe (no decoder) "
+        f"{rep['cached_codes_s_per_pair']} s"
+    )
+    lines.append(
+        f"  the end-of-run evaluation + report on this collection's {rep['pairs']} pairs at the presets' "
+        f"eval_samples=512: before {at['before_s'] / 60:.1f} min, now {at['after_s'] / 60:.1f} min"
+    )
     act = paper["act"]
-    lines.append(f"Policy.act at paper size (224 px, {act['device']}, {act['threads']} threads): first call {act['first_ms']} ms, "
-                 f"then {act['then_ms']} ms per call (mean of 2) -> chunk {act['chunk']}")  # fmt: skip
+    lines.append(
+        f"Policy.act at paper size (224 px, {act['device']}, {act['threads']} threads): first call {act['first_ms']} ms, "
+        f"then {act['then_ms']} ms per call (mean of 2) -> chunk {act['chunk']}"
+    )
     for preset in ("paper", "paper_calvin"):
         s = r[preset]["serve"]
         lines.append(f"serve ({preset}): one request answered in {s['reply_ms']} ms, actions {s['actions']}")
     ev = paper["eval"]
-    lines.append(f"eval (paper, reach, 1 episode of at most {EVAL_STEPS} steps): {ev['env_steps']} env steps, "
-                 f"{ev['policy_calls']} policy calls, {ev['policy_s'] / max(1, ev['policy_calls']):.2f} s per call, "
-                 f"success {ev['overall']:.0%} (random weights)")  # fmt: skip
+    lines.append(
+        f"eval (paper, reach, 1 episode of at most {EVAL_STEPS} steps): {ev['env_steps']} env steps, "
+        f"{ev['policy_calls']} policy calls, {ev['policy_s'] / max(1, ev['policy_calls']):.2f} s per call, "
+        f"success {ev['overall']:.0%} (random weights)"
+    )
     lines.append(f"paper_oxe -> paper_calvin: fine-tuned from {r['paper_oxe']['finetune_init']}")
     lines.append(f"machine at the start: {r['machine']}")
     lines.append(f"machine at the end:   {r['machine_at_end']}")

@@ -17,10 +17,19 @@ def test_tables_hold_the_papers_rows():
 
 
 def test_one_lam_per_mode_and_identical_variants_trained_once(tmp_path):
-    stages = [n for n, _ in build_ablation(tmp_path, load_config("smoke"), seeds=2, dataset=tmp_path / "d",
-                                           progress=False).stages]  # fmt: skip
+    stages = [
+        n
+        for n, _ in build_ablation(
+            tmp_path, load_config("smoke"), seeds=2, dataset=tmp_path / "d", progress=False
+        ).stages
+    ]
     assert [n for n in stages if n.startswith("train-lam-")] == [
-        "train-lam-rgb", "train-lam-depth", "train-lam-rgb+depth", "train-lam-unified", "train-lam-unilarn"]  # fmt: skip
+        "train-lam-rgb",
+        "train-lam-depth",
+        "train-lam-rgb+depth",
+        "train-lam-unified",
+        "train-lam-unilarn",
+    ]
     # unilarn (defaults) == pretrain U->{U,R,D} + finetune U->U == single-task: one run per seed, two aliases
     assert "finetune-unilarn-s1" in stages and "same-pre-urd-ft-u-s1" in stages and "same-single-task-s0" in stages
     assert "finetune-pre-urd-ft-u-s0" not in stages
@@ -30,8 +39,9 @@ def test_one_lam_per_mode_and_identical_variants_trained_once(tmp_path):
 
 
 def test_stage2_runs_shared_by_variants_that_differ_only_in_finetuning(tmp_path):
-    stages = [n for n, _ in build_ablation(tmp_path, load_config("smoke"), dataset=tmp_path / "d",
-                                           progress=False).stages]  # fmt: skip
+    stages = [
+        n for n, _ in build_ablation(tmp_path, load_config("smoke"), dataset=tmp_path / "d", progress=False).stages
+    ]
     # pre-urd-ft-urd fine-tunes from unilarn's stage-2 run; pre-u-ft-u from pre-u-ft-urd's
     assert "finetune-pre-urd-ft-urd-s0" in stages and "pretrain-pre-urd-ft-urd-s0" not in stages
     assert "pretrain-pre-u-ft-urd-s0" in stages and "pretrain-pre-u-ft-u-s0" not in stages
@@ -40,8 +50,12 @@ def test_stage2_runs_shared_by_variants_that_differ_only_in_finetuning(tmp_path)
 
 def test_given_lams_are_used_instead_of_training_them(tmp_path, data_and_lam):
     _, lam = data_and_lam  # a unilarn LAM
-    stages = [n for n, _ in build_ablation(tmp_path, load_config("smoke"), dataset=tmp_path / "d",
-                                           lams={"unilarn": lam}, progress=False).stages]  # fmt: skip
+    stages = [
+        n
+        for n, _ in build_ablation(
+            tmp_path, load_config("smoke"), dataset=tmp_path / "d", lams={"unilarn": lam}, progress=False
+        ).stages
+    ]
     assert "train-lam-unilarn" not in stages and "label-unilarn" in stages and "train-lam-rgb" in stages
     with pytest.raises(ConfigError, match="trained in mode 'unilarn'"):
         build_ablation(tmp_path, load_config("smoke"), dataset=tmp_path / "d", lams={"rgb": lam}, progress=False)

@@ -31,12 +31,18 @@ def test_every_section_runs_and_reports_its_figures(report):
     assert report["failed"] == {} and report["skipped"] == {}
     assert all(s["status"] == "ok" and s["seconds"] > 0 for s in sections.values())
     assert sections["peak"]["bf16_matmul_tflops"] > 0
-    for name, variant in (("stage1", "cached features"), ("stage2", "cached features"), ("stage3", "encoder every step")):
+    for name, variant in (
+        ("stage1", "cached features"),
+        ("stage2", "cached features"),
+        ("stage3", "encoder every step"),
+    ):
         s = sections[name]
         assert s["variant"] == variant  # the paper preset has data.feature_cache on; stage 3 runs the encoder
         assert s["batch"] == s["preset_batch"] == 4 and s["oom_batches"] == []
         assert s["samples_s"] == pytest.approx(4 / (s["step_ms"] / 1e3))
-        assert s["gflop"] > 0 and s["mfu"] == pytest.approx(s["flops_s"] / (sections["peak"]["bf16_matmul_tflops"] * 1e12))
+        assert s["gflop"] > 0 and s["mfu"] == pytest.approx(
+            s["flops_s"] / (sections["peak"]["bf16_matmul_tflops"] * 1e12)
+        )
         assert s["loss_finite"] and sum(s["sdpa_kernels"].values()) > 0
         assert s["peak_mem_gb"] is None and s["fused_adamw"] is False  # CUDA-only figures on CPU
     for prec in ("fp32", "bf16"):
@@ -55,9 +61,24 @@ def test_every_section_runs_and_reports_its_figures(report):
 
 def test_table_has_a_row_for_every_figure(report):
     table = bench_gpu.format_table(report)
-    for needle in ("bf16 matmul peak", "stage1 UniLARN", "stage2 GPT latent", "stage3 GPT actions", "MFU",
-                   "peak mem", "fused AdamW", "SDPA", "batch 1, fp32", "batch 1, bf16", "vs paper 27 ms",
-                   "stage1 loss", "stage3 loss", "falling True", "stage1, batch 4", "ratio"):  # fmt: skip
+    for needle in (
+        "bf16 matmul peak",
+        "stage1 UniLARN",
+        "stage2 GPT latent",
+        "stage3 GPT actions",
+        "MFU",
+        "peak mem",
+        "fused AdamW",
+        "SDPA",
+        "batch 1, fp32",
+        "batch 1, bf16",
+        "vs paper 27 ms",
+        "stage1 loss",
+        "stage3 loss",
+        "falling True",
+        "stage1, batch 4",
+        "ratio",
+    ):
         assert needle in table, needle
     assert "FAILED" not in table and "skipped" not in table
 

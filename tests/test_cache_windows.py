@@ -191,8 +191,9 @@ def test_one_split_per_dataset_whatever_the_roles_asked_for(tmp_path):
     assert set(held_demo) == {i for i in held_all if episodes[i]["role"] == "demo"}
     assert len(held_all) == 6 * 2  # per (task, role): round(0.2 * 10)
     # drawn from (seed, task, role) alone: other tasks in the dataset do not move a task's split
-    fewer = SimpleNamespace(episodes=[e if e["task_name"] == "task-0" else {**e, "task_name": "other"}
-                                      for e in episodes])  # fmt: skip
+    fewer = SimpleNamespace(
+        episodes=[e if e["task_name"] == "task-0" else {**e, "task_name": "other"} for e in episodes]
+    )
     keep = [i for i, e in enumerate(episodes) if e["task_name"] == "task-0"]
     assert [i for i in split_episodes(fewer, 0.2, seed=3)[1] if i in keep] == [i for i in held_all if i in keep]
     assert split_episodes(cache, 0.2, seed=4)[1] != held_all

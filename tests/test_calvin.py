@@ -115,8 +115,13 @@ def test_values_equal_what_was_written(request, which):
         np.testing.assert_array_equal(ep.states, np.stack(want["robot_obs"]).astype(np.float32))
         assert (ep.actions.dtype, ep.states.dtype, ep.depth.dtype) == (np.float32,) * 3
         assert ep.rgb.shape == (meta["length"], 200, 200, 3) and ep.states.shape == (meta["length"], 15)
-        assert (ep.role, ep.task, ep.instruction, ep.index, ep.success) == (meta["role"], meta["task_name"],
-                                                                            meta["instruction"], i, None)  # fmt: skip
+        assert (ep.role, ep.task, ep.instruction, ep.index, ep.success) == (
+            meta["role"],
+            meta["task_name"],
+            meta["instruction"],
+            i,
+            None,
+        )
         assert ep.meta["source"] == "calvin"
         assert (ep.meta["frame_start"], ep.meta["frame_end"]) == (meta["frame_start"], meta["frame_end"])
     if which == "split64":

@@ -113,12 +113,15 @@ def test_console_script_exit_code(tmp_path):
     assert proc.returncode == 2 and proc.stderr.startswith("unilact collect: error: unknown Meta-World task 'nope'")
 
 
-@pytest.mark.parametrize("argv, message", [
-    (["finetune", "--dataset", "D", "--out", "O", "finetune.stepz=3"], "did you mean 'finetune.steps'?"),
-    (["pretrain", "--lam", "L", "--dataset", "D", "--out", "O", "--task", "both"], "policy.task='both'"),
-    (["pretrain", "--lam", "L", "--dataset", "D", "--out", "O", "policy.targets=[u,x]"], "not among u, r, d"),
-    (["finetune", "--dataset", "D", "--out", "O", "--init", "nowhere"], "nowhere: not a trained policy"),
-])  # fmt: skip
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["finetune", "--dataset", "D", "--out", "O", "finetune.stepz=3"], "did you mean 'finetune.steps'?"),
+        (["pretrain", "--lam", "L", "--dataset", "D", "--out", "O", "--task", "both"], "policy.task='both'"),
+        (["pretrain", "--lam", "L", "--dataset", "D", "--out", "O", "policy.targets=[u,x]"], "not among u, r, d"),
+        (["finetune", "--dataset", "D", "--out", "O", "--init", "nowhere"], "nowhere: not a trained policy"),
+    ],
+)
 def test_policy_stages_reject_bad_settings(tmp_path, capsys, monkeypatch, argv, message):
     monkeypatch.chdir(tmp_path)
     code, _, err = run(capsys, *argv)

@@ -111,9 +111,13 @@ def _default_sigint() -> None:
 
 def _cli(*args, **kw):
     return subprocess.Popen(
-        [sys.executable, "-m", "unilact.cli", *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-        preexec_fn=_default_sigint, **kw,
-    )  # fmt: skip
+        [sys.executable, "-m", "unilact.cli", *args],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        preexec_fn=_default_sigint,
+        **kw,
+    )
 
 
 @pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGINT])

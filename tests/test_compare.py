@@ -13,9 +13,19 @@ from unilact.eval.compare import compare_markdown, compare_results, load_result,
 SEEN = {"reach-v3", "push-v3"}
 
 
-SETTINGS = {"seed": 0, "seed_stream": "eval_seed", "episodes": 20, "max_steps": 150, "execute": 5,
-            "execute_setting": None, "num_envs": 5, "camera": "near", "resolution": 64, "instructions": "train",
-            "decode": True}  # fmt: skip
+SETTINGS = {
+    "seed": 0,
+    "seed_stream": "eval_seed",
+    "episodes": 20,
+    "max_steps": 150,
+    "execute": 5,
+    "execute_setting": None,
+    "num_envs": 5,
+    "camera": "near",
+    "resolution": 64,
+    "instructions": "train",
+    "decode": True,
+}
 
 
 def policy(first: dict[str, int], n: int = 20) -> dict:
@@ -39,8 +49,21 @@ def test_seed_means_differences_and_files(tmp_path, capsys):
     a1 = write(tmp_path, "a1", policy({"reach-v3": 12, "push-v3": 8, "drawer-close-v3": 4}), folder=True)
     b0 = write(tmp_path, "b0.json", policy({"reach-v3": 4, "push-v3": 4, "drawer-close-v3": 4}))
     out, js, png = tmp_path / "r" / "cmp.md", tmp_path / "cmp.json", tmp_path / "cmp.png"
-    rc = main(["compare", f"big={a0},{a1}", f"small={b0}", "--out", str(out), "--json", str(js), "--plot", str(png),
-               "--n-boot", "2000"])  # fmt: skip
+    rc = main(
+        [
+            "compare",
+            f"big={a0},{a1}",
+            f"small={b0}",
+            "--out",
+            str(out),
+            "--json",
+            str(js),
+            "--plot",
+            str(png),
+            "--n-boot",
+            "2000",
+        ]
+    )
     assert rc == 0
     s = json.loads(js.read_text())
     big = s["variants"]["big"]
@@ -140,8 +163,19 @@ def test_tasks_restricts_every_result_and_recomputes_its_means(tmp_path, capsys)
     assert main(["compare", f"wide={wide}", f"narrow={narrow}", "--n-boot", "200"]) == 2  # other task sets
     assert "not paired" in capsys.readouterr().err
     js = tmp_path / "cmp.json"
-    rc = main(["compare", f"wide={wide}", f"narrow={narrow}", "--tasks", "reach-v3,push-v3", "--json", str(js),
-               "--n-boot", "200"])  # fmt: skip
+    rc = main(
+        [
+            "compare",
+            f"wide={wide}",
+            f"narrow={narrow}",
+            "--tasks",
+            "reach-v3,push-v3",
+            "--json",
+            str(js),
+            "--n-boot",
+            "200",
+        ]
+    )
     assert rc == 0
     s = json.loads(js.read_text())
     assert list(s["variants"]["wide"]["per_task"]) == ["reach-v3", "push-v3"]
@@ -151,24 +185,37 @@ def test_tasks_restricts_every_result_and_recomputes_its_means(tmp_path, capsys)
     assert "narrow.json has no task drawer-close-v3" in capsys.readouterr().err
 
 
-def provenance(r: dict, sha: str, commit: str = "c0", torch: str = "2.13.0", lam: str | None = "l0",
-               variant: str = "unilarn") -> dict:
+def provenance(
+    r: dict, sha: str, commit: str = "c0", torch: str = "2.13.0", lam: str | None = "l0", variant: str = "unilarn"
+) -> dict:
     """`r` as evaluated from a policy of weights `sha` and LAM `lam` by code `commit` on `torch`."""
-    return {**r, "code": {"commit": commit, "dirty": False}, "torch": torch,
-            "policy": {"path": f"runs/{sha}", "sha256": sha, "variant": variant,
-                       "lam": {"path": "runs/lam", "sha256": lam} if lam else None}}  # fmt: skip
+    return {
+        **r,
+        "code": {"commit": commit, "dirty": False},
+        "torch": torch,
+        "policy": {
+            "path": f"runs/{sha}",
+            "sha256": sha,
+            "variant": variant,
+            "lam": {"path": "runs/lam", "sha256": lam} if lam else None,
+        },
+    }
 
 
-@pytest.mark.parametrize("change, named", [
-    (lambda a, b: b.pop("settings"), "b.json (b) records no `settings`"),
-    (lambda a, b: b["settings"].pop("num_envs"), "b.json (b) does not record settings.num_envs"),
-    (lambda a, b: b["settings"].update(num_envs=1), "settings.num_envs: 5 vs 1"),
-    (lambda a, b: b["settings"].update(seed_stream="other"), "settings.seed_stream: 'eval_seed' vs 'other'"),
-    (lambda a, b: b.update(provenance(b, "w1", commit="c1")), "code (commit, uncommitted changes) differs"),
-    (lambda a, b: b.update(provenance(b, "w1", torch="2.7.0")), "torch differs ('2.13.0' vs '2.7.0')"),
-    (lambda a, b: b.update(provenance(b, "w1", lam="l1")), "policy.lam.sha256 differs ('l0' vs 'l1')"),
-    (lambda a, b: b.update(provenance(b, "w0")), "the same policy twice (policy.sha256 w0"),
-    (lambda a, b: b.pop("code"), "b.json (b) does not record code")])  # fmt: skip
+@pytest.mark.parametrize(
+    "change, named",
+    [
+        (lambda a, b: b.pop("settings"), "b.json (b) records no `settings`"),
+        (lambda a, b: b["settings"].pop("num_envs"), "b.json (b) does not record settings.num_envs"),
+        (lambda a, b: b["settings"].update(num_envs=1), "settings.num_envs: 5 vs 1"),
+        (lambda a, b: b["settings"].update(seed_stream="other"), "settings.seed_stream: 'eval_seed' vs 'other'"),
+        (lambda a, b: b.update(provenance(b, "w1", commit="c1")), "code (commit, uncommitted changes) differs"),
+        (lambda a, b: b.update(provenance(b, "w1", torch="2.7.0")), "torch differs ('2.13.0' vs '2.7.0')"),
+        (lambda a, b: b.update(provenance(b, "w1", lam="l1")), "policy.lam.sha256 differs ('l0' vs 'l1')"),
+        (lambda a, b: b.update(provenance(b, "w0")), "the same policy twice (policy.sha256 w0"),
+        (lambda a, b: b.pop("code"), "b.json (b) does not record code"),
+    ],
+)
 def test_a_comparison_refuses_what_it_cannot_check_or_what_differs_naming_both_files(tmp_path, capsys, change, named):
     a = provenance(policy({"reach-v3": 5, "push-v3": 5}), "w0")
     b = provenance(policy({"reach-v3": 6, "push-v3": 5}), "w1")
@@ -183,8 +230,19 @@ def test_policies_of_other_variants_have_other_lams_and_a_field_can_be_compared_
     a = provenance(policy({"reach-v3": 5, "push-v3": 5}), "w0")
     rgb = provenance(policy({"reach-v3": 6, "push-v3": 5}), "w1", lam="l1", variant="rgb")
     none = provenance(policy({"reach-v3": 6, "push-v3": 5}), "w2", lam=None, variant="none")
-    assert main(["compare", f"a={write(tmp_path, 'a.json', a)}", f"rgb={write(tmp_path, 'rgb.json', rgb)}",
-                 f"none={write(tmp_path, 'none.json', none)}", "--n-boot", "200"]) == 0  # fmt: skip
+    assert (
+        main(
+            [
+                "compare",
+                f"a={write(tmp_path, 'a.json', a)}",
+                f"rgb={write(tmp_path, 'rgb.json', rgb)}",
+                f"none={write(tmp_path, 'none.json', none)}",
+                "--n-boot",
+                "200",
+            ]
+        )
+        == 0
+    )
     capsys.readouterr()
     later = provenance(policy({"reach-v3": 6, "push-v3": 5}), "w3", commit="c1")
     files = [f"a={write(tmp_path, 'a.json', a)}", f"later={write(tmp_path, 'later.json', later)}", "--n-boot", "200"]

@@ -78,10 +78,22 @@ def test_the_long_preset_is_the_cpu_preset_at_seven_times_the_samples():
         for k, v in dataclasses.asdict(getattr(long, section)).items()
         if v != dataclasses.asdict(getattr(cpu, section))[k]
     }
-    assert changed == {"data.augment_shift", "policy.conv_channels", "policy.keypoints", "policy.latent_weight",
-                       "pretrain.steps", "pretrain.batch_size", "finetune.steps", "finetune.batch_size",
-                       "eval.pipeline_episodes", "study.demo_fraction", "study.budgets", "study.variants",
-                       "study.seeds", "study.lanes"}
+    assert changed == {
+        "data.augment_shift",
+        "policy.conv_channels",
+        "policy.keypoints",
+        "policy.latent_weight",
+        "pretrain.steps",
+        "pretrain.batch_size",
+        "finetune.steps",
+        "finetune.batch_size",
+        "eval.pipeline_episodes",
+        "study.demo_fraction",
+        "study.budgets",
+        "study.variants",
+        "study.seeds",
+        "study.lanes",
+    }
     assert (long.study.demo_fraction, long.study.budgets, long.study.seeds) == (0.9, ["all", 10], 2)
     assert (cpu.policy.latent_weight, long.policy.latent_weight) == (1.0, 0.1)
     samples = lambda c: c.finetune.steps * c.finetune.batch_size  # noqa: E731

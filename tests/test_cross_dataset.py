@@ -15,10 +15,24 @@ from unilact.cli import main
 def tiny(mae, t5) -> list[str]:
     """Overrides that shrink a paper preset to seconds on a CPU, its structure (frozen MAE and T5,
     min-max depth, H, chunk, heads) untouched."""
-    lam = dict(mae_dir=mae, image_size=32, patch=8, fdm_patch=8, width=32, heads=2, idm_depth=1, fdm_width=32,
-               fdm_depth=1, fdm_heads=2, queries=4, codebook_size=16, unified_codebook_size=16)  # fmt: skip
-    policy = dict(mae_dir=mae, text_dir=t5, image_size=32, patch=8, width=32, depth=1, heads=2, mlp_hidden=32,
-                  text_tokens=8)  # fmt: skip
+    lam = dict(
+        mae_dir=mae,
+        image_size=32,
+        patch=8,
+        fdm_patch=8,
+        width=32,
+        heads=2,
+        idm_depth=1,
+        fdm_width=32,
+        fdm_depth=1,
+        fdm_heads=2,
+        queries=4,
+        codebook_size=16,
+        unified_codebook_size=16,
+    )
+    policy = dict(
+        mae_dir=mae, text_dir=t5, image_size=32, patch=8, width=32, depth=1, heads=2, mlp_hidden=32, text_tokens=8
+    )
     train = dict(steps=2, batch_size=4, precision="fp32", warmup_steps=1, eval_every=2, ckpt_every=2, log_every=1)
     out = ["data.resolution=32"]
     out += [f"lam.{k}={v}" for k, v in lam.items()] + [f"policy.{k}={v}" for k, v in policy.items()]
@@ -40,21 +54,55 @@ def moving_box_depth(i: int, feats: dict) -> dict:
 def route(tmp_path_factory):
     root = tmp_path_factory.mktemp("oxe2calvin")
     mae, t5 = str(save_tiny_mae(root / "mae")), str(save_tiny_text_model(root / "t5", kind="t5"))
-    oxe = write_rlds_dataset(root / "fractal20220817_data" / "0.1.0", episodes=4, steps=(8, 9, 8, 9), size=32,
-                             depth=True, mutate=moving_box_depth)  # fmt: skip
+    oxe = write_rlds_dataset(
+        root / "fractal20220817_data" / "0.1.0",
+        episodes=4,
+        steps=(8, 9, 8, 9),
+        size=32,
+        depth=True,
+        mutate=moving_box_depth,
+    )
     calvin = write_calvin_split(root / "task_ABC_D" / "training", size=48)
     # the OXE side: depth from the dataset's own depth feature (after `unilact depth` it would be a LeRobot copy)
     oxe_args = ["--preset", "paper_oxe", *tiny(mae, t5), "data.depth_key=steps/observation/depth"]
     assert main(["train-lam", "--dataset", str(oxe), "--out", str(root / "lam"), "--quiet", *oxe_args]) == 0
-    assert main(["pretrain", "--lam", str(root / "lam"), "--dataset", str(oxe), "--out", str(root / "pre"),
-                 "--quiet", *oxe_args]) == 0  # fmt: skip
+    assert (
+        main(
+            [
+                "pretrain",
+                "--lam",
+                str(root / "lam"),
+                "--dataset",
+                str(oxe),
+                "--out",
+                str(root / "pre"),
+                "--quiet",
+                *oxe_args,
+            ]
+        )
+        == 0
+    )
     return root, calvin, ["--preset", "paper_calvin", *tiny(mae, t5)]
 
 
 def test_pretrained_on_oxe_fine_tunes_on_calvin(route):
     root, calvin, calvin_args = route
-    assert main(["finetune", "--init", str(root / "pre"), "--dataset", str(calvin), "--out", str(root / "ft"),
-                 "--quiet", *calvin_args]) == 0  # fmt: skip
+    assert (
+        main(
+            [
+                "finetune",
+                "--init",
+                str(root / "pre"),
+                "--dataset",
+                str(calvin),
+                "--out",
+                str(root / "ft"),
+                "--quiet",
+                *calvin_args,
+            ]
+        )
+        == 0
+    )
     meta = json.loads((root / "ft" / "config.json").read_text())
     assert meta["init"] == str((root / "pre").resolve()) and meta["lam"] == str((root / "lam").resolve())
     assert meta["data"]["rgb_key"] == "rgb_static" and meta["action_dim"] == 7  # CALVIN's own camera and actions
@@ -66,9 +114,23 @@ def test_pretrained_on_oxe_fine_tunes_on_calvin(route):
 
 def test_settings_that_must_match_across_datasets_are_still_checked(route, capsys):
     root, calvin, calvin_args = route
-    for override, named in (("data.frame_offset=3", "H = 3 frames at this dataset's 30 fps"),
-                            ("data.depth_norm=clip", "data.depth_norm='clip' (used: 'minmax')")):  # fmt: skip
-        rc = main(["finetune", "--init", str(root / "pre"), "--dataset", str(calvin), "--out", str(root / "bad"),
-                   "--quiet", *calvin_args, override])  # fmt: skip
+    for override, named in (
+        ("data.frame_offset=3", "H = 3 frames at this dataset's 30 fps"),
+        ("data.depth_norm=clip", "data.depth_norm='clip' (used: 'minmax')"),
+    ):
+        rc = main(
+            [
+                "finetune",
+                "--init",
+                str(root / "pre"),
+                "--dataset",
+                str(calvin),
+                "--out",
+                str(root / "bad"),
+                "--quiet",
+                *calvin_args,
+                override,
+            ]
+        )
         assert rc == 2 and named in capsys.readouterr().err
         assert not (root / "bad").exists()

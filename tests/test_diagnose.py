@@ -43,8 +43,10 @@ def _stub_env(low, high, eye=EYE, look=(0.0, 0.7, 0.1)):
     cam = SimpleNamespace(forward=fwd, up=up)
     space = SimpleNamespace(low=np.r_[np.zeros(3), low], high=np.r_[np.zeros(3), high])
     model = SimpleNamespace(vis=SimpleNamespace(global_=SimpleNamespace(fovy=45.0)))
-    return SimpleNamespace(camera=SimpleNamespace(renderer=SimpleNamespace(scene=SimpleNamespace(camera=[cam]))),
-                           env=SimpleNamespace(_random_reset_space=space, model=model))  # fmt: skip
+    return SimpleNamespace(
+        camera=SimpleNamespace(renderer=SimpleNamespace(scene=SimpleNamespace(camera=[cam]))),
+        env=SimpleNamespace(_random_reset_space=space, model=model),
+    )
 
 
 def test_a_small_goal_box_is_always_found():

@@ -49,8 +49,9 @@ def test_fan_in_init_starts_the_keypoints_spread_and_the_first_kernel_is_a_key(t
     rgb, texts, _ = inputs()
     spread, first = {}, {}
     for init in ("gpt2", "fan_in"):
-        model = tiny_model(text_dir, encoder="conv", conv_channels=[8, 8], keypoints=4, conv_init=init,
-                           conv_first_kernel=3)  # fmt: skip
+        model = tiny_model(
+            text_dir, encoder="conv", conv_channels=[8, 8], keypoints=4, conv_init=init, conv_first_kernel=3
+        )
         first[init] = model.image.stem[0].weight
         with torch.no_grad():
             spread[init] = model.image(rgb.float() / 255, with_xy=True)[1].std(0).mean()

@@ -25,8 +25,12 @@ class FakeEnv:
 
     def _obs(self):
         rgb = np.full((200, 200, 3), self.t % 256, np.uint8)
-        return {"rgb_obs": {"rgb_static": rgb, "rgb_gripper": np.zeros((84, 84, 3), np.uint8)},
-                "depth_obs": {}, "robot_obs": np.zeros(15), "scene_obs": np.zeros(24)}  # fmt: skip
+        return {
+            "rgb_obs": {"rgb_static": rgb, "rgb_gripper": np.zeros((84, 84, 3), np.uint8)},
+            "depth_obs": {},
+            "robot_obs": np.zeros(15),
+            "scene_obs": np.zeros(24),
+        }
 
     def reset(self, robot_obs=None, scene_obs=None):
         self.resets.append((robot_obs, scene_obs))
@@ -98,8 +102,13 @@ def test_official_first_chain():
     s = int(np.searchsorted(counts, k, side="right"))
     offset = k - (counts[s - 1] if s else 0)
     chain = C.chains_for_state(C.initial_states()[s], offset + 1, s)[offset]
-    assert chain == ("rotate_blue_block_right", "move_slider_right", "lift_red_block_slider", "place_in_slider",
-                     "turn_off_lightbulb")  # fmt: skip
+    assert chain == (
+        "rotate_blue_block_right",
+        "move_slider_right",
+        "lift_red_block_slider",
+        "place_in_slider",
+        "turn_off_lightbulb",
+    )
 
 
 def test_chain_constraints():
@@ -118,8 +127,16 @@ def test_chain_constraints():
 
 
 def test_symbolic_rules():
-    s = {"led": 0, "lightbulb": 1, "slider": "right", "drawer": "open", "red_block": "table",
-         "blue_block": "table", "pink_block": "slider_left", "grasped": 0}  # fmt: skip
+    s = {
+        "led": 0,
+        "lightbulb": 1,
+        "slider": "right",
+        "drawer": "open",
+        "red_block": "table",
+        "blue_block": "table",
+        "pink_block": "slider_left",
+        "grasped": 0,
+    }
     assert C.apply_task(s, "lift_pink_block_slider")["pink_block"] == "grasped"
     assert C.apply_task(s, "turn_on_lightbulb") is None
     held = C.apply_task(s, "lift_red_block_table")
@@ -130,8 +147,16 @@ def test_symbolic_rules():
 
 
 def test_initial_env_state():
-    state = {"led": 1, "lightbulb": 0, "slider": "left", "drawer": "closed", "red_block": "table",
-             "blue_block": "slider_right", "pink_block": "table", "grasped": 0}  # fmt: skip
+    state = {
+        "led": 1,
+        "lightbulb": 0,
+        "slider": "left",
+        "drawer": "closed",
+        "red_block": "table",
+        "blue_block": "slider_right",
+        "pink_block": "table",
+        "grasped": 0,
+    }
     robot, scene = C.initial_env_state(state)
     assert robot.shape == (15,) and scene.shape == (24,) and robot[-1] == 1.0
     assert scene[0] == 0.28 and scene[1] == 0 and scene[4] == 0 and scene[5] == 1
@@ -207,8 +232,9 @@ def test_one_task_always_fails(tmp_path):
 def test_step_limit_and_replanning(tmp_path):
     never = set(C.TASKS)
     # chunk 4, execute 3, ep_len 10: 4 policy calls (3+3+3+1 steps), exactly 10 env steps per subtask
-    res, policy, oracle, env = run(tmp_path, policy=FakePolicy(chunk=4), oracle=FakeOracle(never=never),
-                                   ep_len=10, execute=3)  # fmt: skip
+    res, policy, oracle, env = run(
+        tmp_path, policy=FakePolicy(chunk=4), oracle=FakeOracle(never=never), ep_len=10, execute=3
+    )
     assert res["avg_seq_len"] == 0.0 and res["chain_sr"][1] == 0.0
     assert len(env.actions) == 10 * N and policy.acts == 4 * N and policy.resets == N
     assert len(oracle.calls) == 10 * N and all(len(c) == 1 for c in oracle.calls)
@@ -318,9 +344,12 @@ def test_builds_calvin_env_when_installed(tmp_path, monkeypatch):
 
     pkg = types.ModuleType("calvin_env")
     pkg.__file__ = str(tmp_path / "site" / "calvin_env" / "__init__.py")  # no conf/ beside it
-    modules = {"calvin_env": pkg, "calvin_env.envs": types.ModuleType("calvin_env.envs"),
-               "calvin_env.envs.tasks": types.ModuleType("calvin_env.envs.tasks"),
-               "calvin_env.envs.play_table_env": types.ModuleType("calvin_env.envs.play_table_env")}  # fmt: skip
+    modules = {
+        "calvin_env": pkg,
+        "calvin_env.envs": types.ModuleType("calvin_env.envs"),
+        "calvin_env.envs.tasks": types.ModuleType("calvin_env.envs.tasks"),
+        "calvin_env.envs.play_table_env": types.ModuleType("calvin_env.envs.play_table_env"),
+    }
     modules["calvin_env.envs.tasks"].Tasks = Tasks
     modules["calvin_env.envs.play_table_env"].get_env = get_env
     for name, mod in modules.items():

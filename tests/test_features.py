@@ -102,7 +102,9 @@ def test_lam_outputs_from_cached_features_equal_running_the_encoder(cache, tiny_
         cached, encoder = model(o_t, o_h, pair_features(batch)), model(o_t, o_h)
         for m in model.modalities:
             torch.testing.assert_close(cached["recon"][m], encoder["recon"][m], rtol=1e-3, atol=1e-4)
-        assert {k: v.tolist() for k, v in cached["codes"].items()} == {k: v.tolist() for k, v in encoder["codes"].items()}
+        assert {k: v.tolist() for k, v in cached["codes"].items()} == {
+            k: v.tolist() for k, v in encoder["codes"].items()
+        }
         # the IDM's continuous latents agree too, and other frames' rows would give other latents
         feats_rgb = pair_features(batch)["rgb"]
         z = model.idm["rgb"](o_t["rgb"], o_h["rgb"])
@@ -162,8 +164,9 @@ def test_stage2_with_the_feature_cache_trains_like_the_encoder(data_and_lam, tex
     for cached in (True, False):
         cfg = stage_cfg(text_dir, steps=3, encoder="mae", mae_dir=str(tiny_mae), visual_pool=0)
         cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, feature_cache=cached))
-        runs[cached] = load_file(str(pretrain(lam, dataset, tmp_path / f"pre-{cached}", cfg, progress=False)
-                                     / "model.safetensors"))  # fmt: skip
+        runs[cached] = load_file(
+            str(pretrain(lam, dataset, tmp_path / f"pre-{cached}", cfg, progress=False) / "model.safetensors")
+        )
     assert not any(".image." in k or k.startswith("image.") for k in runs[True])  # frozen encoder not saved
     worst, median = weight_gap(runs[True], runs[False])
     assert worst < 1e-3 and median < 2e-5, (worst, median)
@@ -222,8 +225,9 @@ def test_labelling_reads_cached_features_and_gives_the_encoders_labels(data_and_
     dataset, _ = data_and_lam
     lam = train_lam(dataset, tmp_path / "lam", mae_lam_cfg(tiny_mae, True, steps=2), progress=False)
     data = DataConfig(**json.loads((lam / "config.json").read_text())["data"])
-    encoded = label_dataset(lam, dataset, progress=False, label_set="encoder",
-                            data=dataclasses.replace(data, feature_cache=False))  # fmt: skip
+    encoded = label_dataset(
+        lam, dataset, progress=False, label_set="encoder", data=dataclasses.replace(data, feature_cache=False)
+    )
     monkeypatch.setattr(MAEEncoder, "forward", lambda self, x: pytest.fail("labelling ran the frozen encoder"))
     cached = label_dataset(lam, dataset, progress=False, label_set="cached")
     for code in ("rgb", "depth", "unified"):

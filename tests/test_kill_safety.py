@@ -1,7 +1,6 @@
 """What a kill at any moment leaves behind: policy files never older than the checkpoint, every
 temporary cleaned on resume whatever process wrote it, and a cache swap that can be recovered."""
 
-
 import numpy as np
 import pytest
 import torch
@@ -72,9 +71,14 @@ def test_every_temporary_is_cleaned_on_resume_whatever_its_pid(tmp_path):
     from unilact.pipeline import Pipeline
 
     dead, me = dead_pid(), os.getpid()
-    left = [f"pipeline.json.tmp-{dead}-1", f".done/cache.json.tmp-{dead}-2", f"data.cache/labels/lam-x/z_rgb.npy.tmp-{dead}-3",
-            f"finetune-unilact/checkpoints/last.pt.tmp-{me}-4",  # this pid, from a process of it that was killed
-            f"eval-unilact/eval.json.tmp-{dead}-5", f"finetune-unilact/tb/events.tmp-{dead}-6"]  # fmt: skip
+    left = [
+        f"pipeline.json.tmp-{dead}-1",
+        f".done/cache.json.tmp-{dead}-2",
+        f"data.cache/labels/lam-x/z_rgb.npy.tmp-{dead}-3",
+        f"finetune-unilact/checkpoints/last.pt.tmp-{me}-4",  # this pid, from a process of it that was killed
+        f"eval-unilact/eval.json.tmp-{dead}-5",
+        f"finetune-unilact/tb/events.tmp-{dead}-6",
+    ]
     for name in left:
         (tmp_path / name).parent.mkdir(parents=True, exist_ok=True)
         (tmp_path / name).write_text("partial")

@@ -28,8 +28,12 @@ def make_pipeline(out, status, log, lock, fns=None):
 
     for name in ("collect", "a1", "a2", "b1", "c1"):
         p.add(name, stage(name))
-    p.units = [Unit("data", ["collect"]), Unit("a", ["a1", "a2"], ["data"]), Unit("b", ["b1"], ["data"]),
-               Unit("c", ["c1"], ["a"])]  # fmt: skip
+    p.units = [
+        Unit("data", ["collect"]),
+        Unit("a", ["a1", "a2"], ["data"]),
+        Unit("b", ["b1"], ["data"]),
+        Unit("c", ["c1"], ["a"]),
+    ]
     return p
 
 

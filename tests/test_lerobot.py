@@ -165,7 +165,9 @@ def test_tasks_parquet_without_task_strings(tmp_path):
     pq.write_table(pa.table({"task_index": pa.array([0], pa.int64())}), root / "meta/tasks.parquet")
     with pytest.raises(DatasetError, match=r"tasks\.parquet: want column task_index and the task strings"):
         LeRobotDataset(root)
-    pq.write_table(pa.table({"task_index": pa.array([0], pa.int64()), "task": pa.array([7])}), root / "meta/tasks.parquet")
+    pq.write_table(
+        pa.table({"task_index": pa.array([0], pa.int64()), "task": pa.array([7])}), root / "meta/tasks.parquet"
+    )
     with pytest.raises(DatasetError, match=r"tasks\.parquet: column 'task' holds int64, not task strings"):
         LeRobotDataset(root)
 

@@ -63,10 +63,15 @@ def test_config_and_processor_names_with_lerobot():
     from lerobot.configs.types import FeatureType, PolicyFeature
 
     assert PreTrainedConfig.get_choice_class("unilact") is plugin.UniLACTConfig
-    cfg = plugin.UniLACTConfig(chunk_size=5, device="cpu", input_features={
-        CAM: PolicyFeature(type=FeatureType.VISUAL, shape=(3, 128, 128)),
-        f"{CAM}_depth": PolicyFeature(type=FeatureType.VISUAL, shape=(1, 128, 128)),
-    }, output_features={"action": PolicyFeature(type=FeatureType.ACTION, shape=(4,))})  # fmt: skip
+    cfg = plugin.UniLACTConfig(
+        chunk_size=5,
+        device="cpu",
+        input_features={
+            CAM: PolicyFeature(type=FeatureType.VISUAL, shape=(3, 128, 128)),
+            f"{CAM}_depth": PolicyFeature(type=FeatureType.VISUAL, shape=(1, 128, 128)),
+        },
+        output_features={"action": PolicyFeature(type=FeatureType.ACTION, shape=(4,))},
+    )
     cfg.validate_features()
     assert cfg.image_key == CAM and list(cfg.input_features) == [CAM]
     assert cfg.action_delta_indices == [0, 1, 2, 3, 4] and cfg.n_action_steps == 5
@@ -92,7 +97,9 @@ def test_lerobot_camera_is_corner2_moved_and_upright():
         env.close()
 
 
-@pytest.mark.parametrize("mode", ["unilarn", "rgb"])  # the depth path; the RGB path (the tiny unilarn's z_rgb is constant)
+@pytest.mark.parametrize(
+    "mode", ["unilarn", "rgb"]
+)  # the depth path; the RGB path (the tiny unilarn's z_rgb is constant)
 def test_batch_labels_are_the_cache_s_labels(data_and_lam, tmp_path, mode):
     """The plugin's latent labels: the LAM run on a LeRobot batch of (o_t, o_{t+H}) pairs gives every
     frame the label `unilact label` stored in the cache, and -1 where LeRobot padded t+H."""
@@ -179,11 +186,16 @@ def test_processors_change_no_value_with_lerobot():
     from lerobot.configs.types import FeatureType, PolicyFeature
     from lerobot_policy_unilact.processor_unilact import make_unilact_pre_post_processors
 
-    cfg = plugin.UniLACTConfig(chunk_size=5, device="cpu", input_features={
-        CAM: PolicyFeature(type=FeatureType.VISUAL, shape=(3, 8, 8))},
-        output_features={"action": PolicyFeature(type=FeatureType.ACTION, shape=(4,))})  # fmt: skip
-    stats = {CAM: {"mean": np.full((3, 1, 1), 0.5), "std": np.full((3, 1, 1), 0.1)},
-             "action": {"mean": np.ones(4), "std": np.full(4, 2.0)}}  # fmt: skip
+    cfg = plugin.UniLACTConfig(
+        chunk_size=5,
+        device="cpu",
+        input_features={CAM: PolicyFeature(type=FeatureType.VISUAL, shape=(3, 8, 8))},
+        output_features={"action": PolicyFeature(type=FeatureType.ACTION, shape=(4,))},
+    )
+    stats = {
+        CAM: {"mean": np.full((3, 1, 1), 0.5), "std": np.full((3, 1, 1), 0.1)},
+        "action": {"mean": np.ones(4), "std": np.full(4, 2.0)},
+    }
     pre, post = make_unilact_pre_post_processors(cfg, dataset_stats=stats)
     names = [type(s).__name__ for s in pre.steps] + [type(s).__name__ for s in post.steps]
     assert "NormalizerProcessorStep" in names and "UnnormalizerProcessorStep" in names

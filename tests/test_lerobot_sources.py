@@ -124,9 +124,18 @@ def video_feature(h: int, w: int, **info) -> dict:
         "dtype": "video",
         "shape": [h, w, 3],
         "names": ["height", "width", "channels"],
-        "info": {"video.height": h, "video.width": w, "video.codec": "h264", "video.pix_fmt": "yuv444p",
-                 "video.is_depth_map": False, "video.fps": FPS, "video.channels": 3, "has_audio": False, **info},
-    }  # fmt: skip
+        "info": {
+            "video.height": h,
+            "video.width": w,
+            "video.codec": "h264",
+            "video.pix_fmt": "yuv444p",
+            "video.is_depth_map": False,
+            "video.fps": FPS,
+            "video.channels": 3,
+            "has_audio": False,
+            **info,
+        },
+    }
 
 
 def scalar(dtype: str) -> dict:
@@ -174,9 +183,17 @@ def write_hub_v30(root: Path, depth_video: bool = False) -> Path:
         "action": {"dtype": "float32", "shape": [3], "names": ["x", "y", "z"]},
         "next.reward": scalar("float32"),
         "next.done": scalar("bool"),
-        **{k: scalar(t) for k, t in (("timestamp", "float32"), ("frame_index", "int64"), ("episode_index", "int64"),
-                                     ("index", "int64"), ("task_index", "int64"))},
-    }  # fmt: skip
+        **{
+            k: scalar(t)
+            for k, t in (
+                ("timestamp", "float32"),
+                ("frame_index", "int64"),
+                ("episode_index", "int64"),
+                ("index", "int64"),
+                ("task_index", "int64"),
+            )
+        },
+    }
     if depth_video:
         features[DEPTH] = video_feature(H, W, **depth_info, **DEPTH_Q, **{"video.codec": "hevc"})
         features[DEPTH]["shape"] = [H, W, 1]
@@ -187,8 +204,9 @@ def write_hub_v30(root: Path, depth_video: bool = False) -> Path:
         cols = frame_columns(V30_LENGTHS, V30_TASKS, start, eps)
         g = cols["index"].to_numpy()
         cols["next.reward"] = pa.array(np.zeros(len(g)), pa.float32())
-        cols["next.done"] = pa.array(cols["frame_index"].to_numpy() == np.array([V30_LENGTHS[e] - 1 for e in
-                                                                                 cols["episode_index"].to_numpy()]))  # fmt: skip
+        cols["next.done"] = pa.array(
+            cols["frame_index"].to_numpy() == np.array([V30_LENGTHS[e] - 1 for e in cols["episode_index"].to_numpy()])
+        )
         side = []
         for k, e, f in zip(g, cols["episode_index"].to_numpy(), cols["frame_index"].to_numpy(), strict=True):
             png = encode_png(side_frame(int(k)))
@@ -290,9 +308,17 @@ def write_hub_v21(root: Path) -> Path:
         "observation.state": {"dtype": "float32", "shape": [2], "names": None},
         "action": {"dtype": "float32", "shape": [3], "names": None},
         "next.success": scalar("bool"),
-        **{k: scalar(t) for k, t in (("timestamp", "float32"), ("frame_index", "int64"), ("episode_index", "int64"),
-                                     ("index", "int64"), ("task_index", "int64"))},
-    }  # fmt: skip
+        **{
+            k: scalar(t)
+            for k, t in (
+                ("timestamp", "float32"),
+                ("frame_index", "int64"),
+                ("episode_index", "int64"),
+                ("index", "int64"),
+                ("task_index", "int64"),
+            )
+        },
+    }
     write_json(
         root / "meta/info.json",
         {
@@ -397,8 +423,12 @@ def test_v30_damage_lists_every_problem(hub_v30, tmp_path, capsys):
     edit_json(bad / "meta/info.json", total_frames=23, total_episodes=4)
     meta = bad / "meta/episodes/chunk-000/file-001.parquet"
     table = pq.read_table(meta)
-    pq.write_table(table.set_column(table.column_names.index("dataset_from_index"), "dataset_from_index",
-                                    pa.array([17], pa.int64())), meta)  # fmt: skip
+    pq.write_table(
+        table.set_column(
+            table.column_names.index("dataset_from_index"), "dataset_from_index", pa.array([17], pa.int64())
+        ),
+        meta,
+    )
 
     problems = LeRobotDataset(bad).check()  # all of them from the metadata, before any frame is decoded
     assert len(problems) == 6, problems

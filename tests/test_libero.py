@@ -145,8 +145,13 @@ def test_upright_rotates_half_a_turn():
 
 
 def test_protocol_constants_are_openpis():
-    assert MAX_STEPS == {"libero_spatial": 220, "libero_object": 280, "libero_goal": 300, "libero_10": 520,
-                         "libero_90": 400}  # fmt: skip
+    assert MAX_STEPS == {
+        "libero_spatial": 220,
+        "libero_object": 280,
+        "libero_goal": 300,
+        "libero_10": 520,
+        "libero_90": 400,
+    }
     assert NUM_STEPS_WAIT == 10 and NOOP_ACTION == (0, 0, 0, 0, 0, 0, -1) and lb.ENV_SEED == 7
     assert lb.NUM_INIT_STATES == 50 and lb.FPS == 20
 
@@ -201,8 +206,20 @@ def test_eval_json_has_the_metaworld_layout(tmp_path):
     res, suite, _ = run(tmp_path, tasks="0,task_2_name", episodes=4, videos_per_task=1)
     assert list(res["tasks"]) == ["task_0_name", "task_2_name"] and suite.closed == 2
     assert json.loads((tmp_path / "out/eval.json").read_text()) == json.loads(json.dumps(res))
-    for key in ("tasks", "seen", "unseen", "overall", "pc_success", "wall_s", "env_steps", "env_steps_per_s",
-                "policy_calls", "policy_s", "settings", "videos"):  # fmt: skip
+    for key in (
+        "tasks",
+        "seen",
+        "unseen",
+        "overall",
+        "pc_success",
+        "wall_s",
+        "env_steps",
+        "env_steps_per_s",
+        "policy_calls",
+        "policy_s",
+        "settings",
+        "videos",
+    ):
         assert key in res, key
     rates = []
     for tid, name in ((0, "task_0_name"), (2, "task_2_name")):
@@ -226,8 +243,13 @@ def test_eval_json_has_the_metaworld_layout(tmp_path):
 
 
 def test_bad_arguments_are_config_errors(tmp_path):
-    for kw, match in ((dict(episodes=51), "episodes"), (dict(camera="top"), "camera"), (dict(tasks="7"), "0..2"),
-                      (dict(tasks="task_1_nam"), "did you mean 'task_1_name'"), (dict(execute=0), "execute")):  # fmt: skip
+    for kw, match in (
+        (dict(episodes=51), "episodes"),
+        (dict(camera="top"), "camera"),
+        (dict(tasks="7"), "0..2"),
+        (dict(tasks="task_1_nam"), "did you mean 'task_1_name'"),
+        (dict(execute=0), "execute"),
+    ):
         with pytest.raises(ConfigError, match=match):
             run(tmp_path, **kw)
     with pytest.raises(ConfigError, match="did you mean 'libero_goal'"):
@@ -288,9 +310,13 @@ def test_config_file_is_written_before_libero_is_imported(fake_install, tmp_path
     path = lb.ensure_libero_config()
     assert path == tmp_path / "cfg/config.yaml" and os.environ["LIBERO_CONFIG_PATH"] == str(tmp_path / "cfg")
     config = yaml.safe_load(path.read_text())
-    assert config == {"benchmark_root": str(fake_install), "bddl_files": str(fake_install / "bddl_files"),
-                      "init_states": str(fake_install / "init_files"), "assets": str(fake_install / "assets"),
-                      "datasets": str(fake_install.parent / "datasets")}  # fmt: skip
+    assert config == {
+        "benchmark_root": str(fake_install),
+        "bddl_files": str(fake_install / "bddl_files"),
+        "init_states": str(fake_install / "init_files"),
+        "assets": str(fake_install / "assets"),
+        "datasets": str(fake_install.parent / "datasets"),
+    }
     path.write_text(yaml.safe_dump({**config, "datasets": "/elsewhere"}))  # a user's complete file is kept
     assert yaml.safe_load(lb.ensure_libero_config().read_text())["datasets"] == "/elsewhere"
     path.write_text(yaml.safe_dump({"assets": "/x"}))  # an incomplete one is rewritten

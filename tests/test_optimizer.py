@@ -33,22 +33,42 @@ def check(model: nn.Module, must_spare: set[str]) -> None:
     assert decayed == layers & trainable  # exactly the Linear / Conv weight matrices
     for name in spared:
         leaf = name.rsplit(".", 1)[-1]
-        assert name in must_spare or leaf == "bias" or ".ln" in name or "norm" in name or any(
-            s in name for s in SPARED), name  # fmt: skip
+        assert (
+            name in must_spare or leaf == "bias" or ".ln" in name or "norm" in name or any(s in name for s in SPARED)
+        ), name
 
 
 def test_policy_decays_only_weight_matrices(text_dir):
     model = UniLACT(tiny_policy_cfg(text_dir), SPEC, 4, 5, ["u", "r", "d"])
-    must = {"text_pos", "visual_pos", "latent_pos", "action_queries", "bos.u", "bos.r", "bos.d", "bos.multi",
-            "code_embed.unified.weight", "gpt.blocks.0.ln1.weight", "gpt.ln.weight", "gpt.blocks.0.attn.qkv.bias"}  # fmt: skip
+    must = {
+        "text_pos",
+        "visual_pos",
+        "latent_pos",
+        "action_queries",
+        "bos.u",
+        "bos.r",
+        "bos.d",
+        "bos.multi",
+        "code_embed.unified.weight",
+        "gpt.blocks.0.ln1.weight",
+        "gpt.ln.weight",
+        "gpt.blocks.0.attn.qkv.bias",
+    }
     check(model, must)
 
 
 @pytest.mark.parametrize("vq_ema", [True, False])
 def test_unilarn_decays_only_weight_matrices(vq_ema):
     model = UniLARN(LAMConfig(mode="unilarn", vq_ema=vq_ema, **TINY))
-    must = {"idm.rgb.queries", "idm.rgb.frame", "idm.depth.queries", "fdm.rgb.latent_pos", "idm.rgb.encoder.embed.pos",
-            "fdm.depth.embed.pos", "fuse.bias"}  # fmt: skip
+    must = {
+        "idm.rgb.queries",
+        "idm.rgb.frame",
+        "idm.depth.queries",
+        "fdm.rgb.latent_pos",
+        "idm.rgb.encoder.embed.pos",
+        "fdm.depth.embed.pos",
+        "fuse.bias",
+    }
     if not vq_ema:  # codebooks learned by the optimiser are code embeddings too
         must |= {n for n, p in model.named_parameters() if "codebook" in n and p.requires_grad}
         assert any("codebook" in n for n in must)

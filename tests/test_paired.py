@@ -64,8 +64,14 @@ def result(successes: dict[str, list[bool]], seen: set[str], seed0: int = 0) -> 
     tasks = {}
     for k, (t, s) in enumerate(successes.items()):
         eps = [{"episode": i, "seed": seed0 + 1000 * k + i, "success": bool(v), "steps": 1} for i, v in enumerate(s)]
-        tasks[t] = {"successes": int(sum(s)), "episodes": len(s), "rate": float(np.mean(s)),
-                    "ci95": list(wilson(int(sum(s)), len(s))), "seen": t in seen, "per_episode": eps}  # fmt: skip
+        tasks[t] = {
+            "successes": int(sum(s)),
+            "episodes": len(s),
+            "rate": float(np.mean(s)),
+            "ci95": list(wilson(int(sum(s)), len(s))),
+            "seen": t in seen,
+            "per_episode": eps,
+        }
 
     def mean(which):
         rates = [r["rate"] for r in tasks.values() if which is None or r["seen"] == which]
@@ -85,14 +91,30 @@ def test_paired_difference_needs_the_same_layouts():
     assert paired_difference(no_unseen, no_unseen, seen=False) is None
 
 
-@pytest.mark.parametrize("key, a_value, b_value", [("max_steps", 150, 250), ("decode", True, False),
-                                                   ("camera", "near", "workspace"), ("instructions", "train", "held_out"),
-                                                   ("execute_setting", None, 2)])  # fmt: skip
+@pytest.mark.parametrize(
+    "key, a_value, b_value",
+    [
+        ("max_steps", 150, 250),
+        ("decode", True, False),
+        ("camera", "near", "workspace"),
+        ("instructions", "train", "held_out"),
+        ("execute_setting", None, 2),
+    ],
+)
 def test_evaluations_with_other_settings_are_refused_naming_the_field(key, a_value, b_value):
     a = result({"reach-v3": [True] * 4}, {"reach-v3"})
     b = result({"reach-v3": [False] * 4}, {"reach-v3"})
-    base = {"seed": 0, "episodes": 4, "max_steps": 150, "execute": 5, "execute_setting": None, "camera": "near",
-            "resolution": 64, "instructions": "train", "decode": True}  # fmt: skip
+    base = {
+        "seed": 0,
+        "episodes": 4,
+        "max_steps": 150,
+        "execute": 5,
+        "execute_setting": None,
+        "camera": "near",
+        "resolution": 64,
+        "instructions": "train",
+        "decode": True,
+    }
     a["settings"], b["settings"] = {**base, key: a_value}, {**base, key: b_value}
     named = "execute" if key == "execute_setting" else key
     with pytest.raises(UnilactError, match=rf"other settings \(settings.{named}\w*: {a_value!r} vs {b_value!r}\)"):
@@ -131,7 +153,8 @@ def test_pipeline_report_gives_paired_differences(tmp_path):
         f"| UniLACT (unilarn latents) − no latent pretraining ({total} steps)",
         f"| RGB-only latents (Moto-style) − no latent pretraining ({total} steps)",
         f"| UniLACT (unilarn latents) − no latent pretraining ({ft} steps)",
-        f"| RGB-only latents (Moto-style) − no latent pretraining ({ft} steps)"]  # fmt: skip
+        f"| RGB-only latents (Moto-style) − no latent pretraining ({ft} steps)",
+    ]
     a, b = (json.loads((tmp_path / f"eval-{n}" / "eval.json").read_text()) for n in ("unilact", "none"))
     assert format_difference(paired_difference(a, b, seen=True)) in rows[1]
     assert f"as `none-ft`, {ft}" in text
@@ -145,13 +168,19 @@ def test_every_policy_of_a_comparison_is_evaluated_on_the_same_layouts(tmp_path,
     from unilact import ablate, pipeline
 
     calls = []
-    monkeypatch.setattr(pipeline, "evaluate_stage", lambda run, out, cfg, progress, episodes=None:
-                        calls.append((run, cfg.eval, episodes)))  # fmt: skip
+    monkeypatch.setattr(
+        pipeline,
+        "evaluate_stage",
+        lambda run, out, cfg, progress, episodes=None: calls.append((run, cfg.eval, episodes)),
+    )
     cfg = load_config("smoke", ["eval.pipeline_episodes=3"])
-    for p in (pipeline.build_pipeline(tmp_path / "p", cfg, progress=False),
-              pipeline.build_pipeline(tmp_path / "p", cfg, progress=False, lane="baselines"),
-              ablate.build_ablation(tmp_path / "a", cfg, seeds=2, tables=["modality"], dataset=tmp_path / "d",
-                                    progress=False)):  # fmt: skip
+    for p in (
+        pipeline.build_pipeline(tmp_path / "p", cfg, progress=False),
+        pipeline.build_pipeline(tmp_path / "p", cfg, progress=False, lane="baselines"),
+        ablate.build_ablation(
+            tmp_path / "a", cfg, seeds=2, tables=["modality"], dataset=tmp_path / "d", progress=False
+        ),
+    ):
         for name, fn in p.stages:
             if name.startswith("eval-"):
                 fn()

@@ -16,10 +16,11 @@ def test_every_stage_of_the_paper_presets_runs_at_paper_size(tmp_path):
     spec.loader.exec_module(check)
     r = check.run_check(tmp_path, threads=2)
     names = {(s["preset"], s["name"]) for s in r["stages"]}
-    for preset, stages in (("paper", ("collect", "cache", "train-lam", "label", "pretrain", "finetune", "eval", "act",
-                                      "serve")),
-                           ("paper_calvin", ("cache", "train-lam", "label", "pretrain", "finetune", "serve")),
-                           ("paper_oxe", ("train-lam", "pretrain", "ft-calvin"))):  # fmt: skip
+    for preset, stages in (
+        ("paper", ("collect", "cache", "train-lam", "label", "pretrain", "finetune", "eval", "act", "serve")),
+        ("paper_calvin", ("cache", "train-lam", "label", "pretrain", "finetune", "serve")),
+        ("paper_oxe", ("train-lam", "pretrain", "ft-calvin")),
+    ):
         assert {(preset, s) for s in stages} <= names
     gpt = r["params"]["paper preset"]["trainable_m"][3]
     assert abs(gpt - check.PAPER_PARAMS_M) < 2.0  # 88.2 M against the paper's 89.8 M

@@ -15,10 +15,12 @@ from unilact.pipeline import Pipeline, build_pipeline
 def make(out, calls, fail_at=None, cfg=None):
     p = Pipeline(out, cfg or load_config("smoke"), progress=False)
     for name in ("a", "b", "c"):
+
         def fn(n=name):
             if n == fail_at:
                 raise KeyboardInterrupt  # as if Ctrl-C'd inside the stage
             calls.append(n)
+
         p.add(name, fn)
     return p
 
@@ -72,8 +74,9 @@ def test_background_stage_runs_beside_the_next_and_finishes_before_a_waiting_one
 def test_a_background_stage_records_its_own_time_not_the_longer_stage_beside_it(tmp_path):
     seen = {}
     p = Pipeline(tmp_path, load_config("smoke"), progress=False)
-    p.add_background("eval", lambda: _write_after(tmp_path / "x", 0.2),
-                     then=lambda: seen.update(p.status["stages"]["eval"]))  # fmt: skip
+    p.add_background(
+        "eval", lambda: _write_after(tmp_path / "x", 0.2), then=lambda: seen.update(p.status["stages"]["eval"])
+    )
     p.add("train", lambda: time.sleep(2.5))  # the run looks at the evaluation again only after this
     p.add("report", lambda: None, wait=True)
     p.run()
@@ -86,8 +89,11 @@ def test_a_background_stage_records_its_own_time_not_the_longer_stage_beside_it(
 def test_a_failed_background_stage_stops_the_run_with_its_log_and_no_marker(tmp_path):
     calls = []
     p = Pipeline(tmp_path, load_config("smoke"), progress=False)
-    p.add_background("eval", lambda: [sys.executable, "-c", "import sys; print('boom in eval'); sys.exit(3)"],
-                     then=lambda: calls.append("then"))  # fmt: skip
+    p.add_background(
+        "eval",
+        lambda: [sys.executable, "-c", "import sys; print('boom in eval'); sys.exit(3)"],
+        then=lambda: calls.append("then"),
+    )
     p.add("report", lambda: calls.append("report"), wait=True)
     with pytest.raises(UnilactError, match=r"(?s)eval failed \(exit 3\).*boom in eval"):
         p.run()
@@ -117,8 +123,16 @@ def variant_stages(variant: str) -> list[str]:
 def test_default_pipeline_has_every_stage_and_the_baselines(tmp_path):
     cfg = load_config("cpu", ["eval.pipeline_parallel=false", "eval.baselines=[rgb,none,none-ft]"])
     names = [n for n, _ in build_pipeline(tmp_path, cfg, progress=False).stages]
-    assert names == ["collect", *variant_stages("unilact"), *variant_stages("rgb"), "finetune-none", "eval-none",
-                     "finetune-none-ft", "eval-none-ft", "report"]  # fmt: skip
+    assert names == [
+        "collect",
+        *variant_stages("unilact"),
+        *variant_stages("rgb"),
+        "finetune-none",
+        "eval-none",
+        "finetune-none-ft",
+        "eval-none-ft",
+        "report",
+    ]
 
 
 def test_parallel_pipeline_runs_the_baselines_as_one_background_lane(tmp_path):
@@ -126,9 +140,18 @@ def test_parallel_pipeline_runs_the_baselines_as_one_background_lane(tmp_path):
     p = build_pipeline(tmp_path, cfg, progress=False)
     # every LAM first, one after the other at every thread, and the lane's labels; then the lane
     # and the no-latent rows' evaluations here, each once the lane has fine-tuned its policy
-    assert [n for n, _ in p.stages] == ["collect", "cache", "train-lam-unilact", "train-lam-rgb", "label-rgb",
-                                        "baselines", *variant_stages("unilact")[1:], "eval-none", "eval-none-ft",
-                                        "report"]  # fmt: skip
+    assert [n for n, _ in p.stages] == [
+        "collect",
+        "cache",
+        "train-lam-unilact",
+        "train-lam-rgb",
+        "label-rgb",
+        "baselines",
+        *variant_stages("unilact")[1:],
+        "eval-none",
+        "eval-none-ft",
+        "report",
+    ]
     assert p.needs == {"eval-none": "finetune-none", "eval-none-ft": "finetune-none-ft"}
     assert list(p.background) == ["baselines"] and "report" in p.barriers  # the report waits for the lane
     cmd = dict(p.stages)["baselines"]()
@@ -172,8 +195,22 @@ def test_eval_takes_the_protocol_from_the_policys_dataset(collected_policy, caps
 
     run, root = collected_policy
     assert json.loads((run / "config.json").read_text())["dataset"] == str(root.resolve())
-    args = ["eval", "--policy", str(run), "--out", "ev", "--tasks", "reach-v3,drawer-close-v3", "--episodes", "1",
-            "--quiet", "--preset", "smoke", "eval.max_steps=2", "eval.videos_per_task=0"]  # fmt: skip
+    args = [
+        "eval",
+        "--policy",
+        str(run),
+        "--out",
+        "ev",
+        "--tasks",
+        "reach-v3,drawer-close-v3",
+        "--episodes",
+        "1",
+        "--quiet",
+        "--preset",
+        "smoke",
+        "eval.max_steps=2",
+        "eval.videos_per_task=0",
+    ]
     assert main(args) == 0
     result = json.loads(Path("ev/eval.json").read_text())
     assert result["settings"]["camera"] == "corner2" and result["settings"]["resolution"] == 40  # not the preset's
@@ -185,8 +222,22 @@ def test_eval_of_a_policy_whose_dataset_moved_is_an_error_naming_what_to_pass(co
 
     run, root = collected_policy
     moved = root.rename(root.with_name("moved"))
-    args = ["eval", "--policy", str(run), "--out", "ev", "--tasks", "reach-v3", "--episodes", "1", "--quiet",
-            "--preset", "smoke", "eval.max_steps=2", "eval.videos_per_task=0"]  # fmt: skip
+    args = [
+        "eval",
+        "--policy",
+        str(run),
+        "--out",
+        "ev",
+        "--tasks",
+        "reach-v3",
+        "--episodes",
+        "1",
+        "--quiet",
+        "--preset",
+        "smoke",
+        "eval.max_steps=2",
+        "eval.videos_per_task=0",
+    ]
     assert main(args) == 2
     err = capsys.readouterr().err
     assert str(root.resolve()) in err and "is not there" in err and "pass --dataset PATH" in err
@@ -213,7 +264,9 @@ def test_old_runs_with_a_relative_dataset_path_resolve_from_the_current_folder(t
 
     (tmp_path / "data").mkdir()
     monkeypatch.chdir(tmp_path)
-    assert policy_dataset(tmp_path / "run", {"dataset": "data"}) == tmp_path / "data"  # as older runs stored it: relative
+    assert (
+        policy_dataset(tmp_path / "run", {"dataset": "data"}) == tmp_path / "data"
+    )  # as older runs stored it: relative
     monkeypatch.chdir(tmp_path / "data")
     with pytest.raises(DatasetError, match="a relative path, resolved from"):
         policy_dataset(tmp_path / "run", {"dataset": "data"})
@@ -225,11 +278,18 @@ def test_the_no_latent_baseline_gets_the_same_total_optimiser_steps(tmp_path, mo
 
     cfg = load_config("smoke", ["pretrain.steps=30", "finetune.steps=20", "eval.baselines=[rgb,none,none-ft]"])
     steps = {}
-    for build in (lambda: pipeline.build_pipeline(tmp_path / "p", cfg, progress=False).stages,
-                  lambda: pipeline.build_pipeline(tmp_path / "p", cfg, progress=False, lane="baselines").stages,
-                  lambda: ablate.build_ablation(tmp_path / "a", cfg, tables=["modality"], dataset=tmp_path / "d",
-                                                progress=False).stages):  # fmt: skip
-        monkeypatch.setattr(stage3, "finetune", lambda data, out, c, **kw: steps.__setitem__(str(out), c.finetune.steps))
+    for build in (
+        lambda: pipeline.build_pipeline(tmp_path / "p", cfg, progress=False).stages,
+        lambda: pipeline.build_pipeline(tmp_path / "p", cfg, progress=False, lane="baselines").stages,
+        lambda: (
+            ablate.build_ablation(
+                tmp_path / "a", cfg, tables=["modality"], dataset=tmp_path / "d", progress=False
+            ).stages
+        ),
+    ):
+        monkeypatch.setattr(
+            stage3, "finetune", lambda data, out, c, **kw: steps.__setitem__(str(out), c.finetune.steps)
+        )
         for name, fn in build():
             if name.startswith("finetune-"):
                 fn()
@@ -242,12 +302,18 @@ def test_the_no_latent_baseline_gets_the_same_total_optimiser_steps(tmp_path, mo
 def test_stage_times_of_both_processes_and_the_wall_span(tmp_path):
     from unilact.pipeline import stage_seconds, wall_minutes
 
-    for name, stages in (("pipeline.json", {"collect": 60, "baselines": 600, "train-lam-unilact": 300}),
-                         ("pipeline-baselines.json", {"train-lam-rgb": 240, "finetune-none": 120})):  # fmt: skip
-        (tmp_path / name).write_text(json.dumps({"stages": {k: {"state": "done", "seconds": v} for k, v in stages.items()}}))
+    for name, stages in (
+        ("pipeline.json", {"collect": 60, "baselines": 600, "train-lam-unilact": 300}),
+        ("pipeline-baselines.json", {"train-lam-rgb": 240, "finetune-none": 120}),
+    ):
+        (tmp_path / name).write_text(
+            json.dumps({"stages": {k: {"state": "done", "seconds": v} for k, v in stages.items()}})
+        )
     procs = stage_seconds(tmp_path)
-    assert procs == {"main": {"collect": 60, "train-lam-unilact": 300}, "baselines": {"train-lam-rgb": 240,
-                                                                                      "finetune-none": 120}}  # fmt: skip
+    assert procs == {
+        "main": {"collect": 60, "train-lam-unilact": 300},
+        "baselines": {"train-lam-rgb": 240, "finetune-none": 120},
+    }
     (tmp_path / ".done").mkdir()
     for name, seconds, finished in (("collect", 60, 1060), ("baselines", 600, 1700), ("train-lam-unilact", 300, 1400)):
         (tmp_path / ".done" / f"{name}.json").write_text(json.dumps({"seconds": seconds, "finished": finished}))

@@ -37,8 +37,7 @@ class FixedGripper(PlainBC):
     ],
 )
 def test_gripper_binarised_between_the_experts_open_and_closed_values(value, loss, expected):
-    policy = BCPolicy(FixedGripper(value, loss), {"push the puck": "push-v3"}, resolution=64,
-                      gripper_threshold=0.3)  # fmt: skip
+    policy = BCPolicy(FixedGripper(value, loss), {"push the puck": "push-v3"}, resolution=64, gripper_threshold=0.3)
     actions = policy.act(np.zeros((2, 64, 64, 3), np.uint8), "push the puck")
     assert actions.shape == (2, 5, 4)
     assert np.all(actions[..., -1] == expected)

@@ -26,8 +26,19 @@ SPEC = LatentSpec("unilarn", 4, {"rgb": 16, "depth": 16, "unified": 16})
 
 
 def tiny_policy_cfg(text_dir, **kw) -> PolicyConfig:
-    base = dict(text_dir=str(text_dir), image_size=32, patch=8, enc_width=32, enc_depth=1, enc_heads=2, width=32,
-                depth=2, heads=2, mlp_hidden=32, dropout=0.0)  # fmt: skip
+    base = dict(
+        text_dir=str(text_dir),
+        image_size=32,
+        patch=8,
+        enc_width=32,
+        enc_depth=1,
+        enc_heads=2,
+        width=32,
+        depth=2,
+        heads=2,
+        mlp_hidden=32,
+        dropout=0.0,
+    )
     return PolicyConfig(**{**base, **kw})
 
 
@@ -43,7 +54,13 @@ def inputs(b=3, seed=0):
     return rgb, texts, torch.randint(0, 16, (b, 4), generator=g)
 
 
-KEYPOINT_SKIP = {"action_skip": True, "skip_input": "keypoints", "encoder": "conv", "conv_channels": [8, 8], "keypoints": 4}
+KEYPOINT_SKIP = {
+    "action_skip": True,
+    "skip_input": "keypoints",
+    "encoder": "conv",
+    "conv_channels": [8, 8],
+    "keypoints": 4,
+}
 HEADS = [{}, {"action_skip": True}] + [{"action_skip": True, "action_context": c} for c in ("latents", "codes")]
 HEADS += [{**KEYPOINT_SKIP, "action_context": c} for c in ("latents", "codes")]
 
@@ -144,7 +161,9 @@ def test_no_latent_queries_alone_equal_the_full_masked_pass(text_dir, context):
     with torch.no_grad():
         # the first query is seen by every later one (causal); a random direction, since a constant
         # shift of every channel is what the first LayerNorm removes (moved == ref up to rounding)
-        model.action_queries[:, 0] += torch.randn(model.action_queries.shape[-1], generator=torch.Generator().manual_seed(0))
+        model.action_queries[:, 0] += torch.randn(
+            model.action_queries.shape[-1], generator=torch.Generator().manual_seed(0)
+        )
     moved = model(rgb, texts, None, None, True)["arm"]
     assert (moved[:, 1:] - ref["arm"][:, 1:]).abs().max() > 1e-3  # well beyond rounding
 
@@ -189,9 +208,16 @@ def test_text_padding_is_never_attended(text_dir, head):
     torch.testing.assert_close(model.generate(rgb, texts)["arm"], decoded)
 
 
-@pytest.mark.parametrize("mode, wanted, expect", [
-    ("unilarn", ["u", "r", "d"], ["u", "r", "d"]), ("unified", ["u", "r", "d"], ["u"]),
-    ("rgb", ["u"], ["r"]), ("rgb+depth", ["u", "r", "d"], ["r", "d"]), ("depth", ["u", "d"], ["d"])])  # fmt: skip
+@pytest.mark.parametrize(
+    "mode, wanted, expect",
+    [
+        ("unilarn", ["u", "r", "d"], ["u", "r", "d"]),
+        ("unified", ["u", "r", "d"], ["u"]),
+        ("rgb", ["u"], ["r"]),
+        ("rgb+depth", ["u", "r", "d"], ["r", "d"]),
+        ("depth", ["u", "d"], ["d"]),
+    ],
+)
 def test_lam_modes_map_onto_targets(mode, wanted, expect):
     assert LatentSpec(mode, 4, {}).resolve(wanted, "policy.targets") == expect
 
@@ -211,8 +237,13 @@ def test_tiny_model_overfits_one_batch(text_dir):
     model = tiny_model(text_dir).train()
     rgb, texts, codes = inputs(b=3)
     actions = torch.rand(3, 5, 4) * 2 - 1
-    batch = {"rgb": rgb, "instruction": texts, "targets": {"s/z_unified": codes}, "actions": actions,
-             "action_mask": torch.ones(3, 5, dtype=torch.bool)}  # fmt: skip
+    batch = {
+        "rgb": rgb,
+        "instruction": texts,
+        "targets": {"s/z_unified": codes},
+        "actions": actions,
+        "action_mask": torch.ones(3, 5, dtype=torch.bool),
+    }
     opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=3e-3)
     for _ in range(250):
         lat, logs, out = latent_loss(model, batch, "s", "u", with_actions=True, block_latents=torch.zeros(3).bool())
@@ -232,9 +263,14 @@ def test_finetune_step_loss_weighs_the_latent_loss_and_turns_targets_by_step(tex
 
     model = tiny_model(text_dir)
     rgb, texts, codes = inputs()
-    batch = {"rgb": rgb, "instruction": texts, "actions": torch.rand(3, 5, 4) * 2 - 1,
-             "action_mask": torch.ones(3, 5, dtype=torch.bool), "latent_valid": torch.ones(3, dtype=torch.bool),
-             "targets": {f"s/z_{c}": codes for c in ("unified", "rgb", "depth")}}  # fmt: skip
+    batch = {
+        "rgb": rgb,
+        "instruction": texts,
+        "actions": torch.rand(3, 5, 4) * 2 - 1,
+        "action_mask": torch.ones(3, 5, dtype=torch.bool),
+        "latent_valid": torch.ones(3, dtype=torch.bool),
+        "targets": {f"s/z_{c}": codes for c in ("unified", "rgb", "depth")},
+    }
     blocked = torch.ones(3, dtype=torch.bool)  # latent_mask_prob 1.0: every sample blocked, no draw
     policy = dataclasses.replace(model.cfg, latent_mask_prob=1.0, latent_weight=0.3)
     for step, target in ((0, "u"), (1, "r"), (5, "d")):
@@ -252,10 +288,15 @@ def test_finetune_step_loss_weighs_the_latent_loss_and_turns_targets_by_step(tex
 
 
 def stage_cfg(text_dir, steps=6, holdout=0.0, **policy) -> Config:
-    tc = TrainConfig(steps=steps, batch_size=8, warmup_steps=2, eval_every=steps, ckpt_every=steps, log_every=1,
-                     lr=1e-3)  # fmt: skip
-    return Config(data=DataConfig(resolution=32, frame_offset=2, augment_shift=0, action_chunk=5, holdout=holdout),
-                  policy=tiny_policy_cfg(text_dir, **policy), pretrain=tc, finetune=tc)  # fmt: skip
+    tc = TrainConfig(
+        steps=steps, batch_size=8, warmup_steps=2, eval_every=steps, ckpt_every=steps, log_every=1, lr=1e-3
+    )
+    return Config(
+        data=DataConfig(resolution=32, frame_offset=2, augment_shift=0, action_chunk=5, holdout=holdout),
+        policy=tiny_policy_cfg(text_dir, **policy),
+        pretrain=tc,
+        finetune=tc,
+    )
 
 
 def test_pretrain_then_finetune_then_act(data_and_lam, text_dir, tmp_path):
@@ -291,11 +332,22 @@ def test_an_evaluation_records_what_it_evaluated(data_and_lam, text_dir, tmp_pat
     cfg.finetune = dataclasses.replace(cfg.finetune, seed=3)
     ft = finetune(dataset, tmp_path / "ft", cfg, lam_run=lam, progress=False)
     policy = Policy.from_pretrained(ft, decode=False)
-    evaluate(policy, ["reach-v3"], tmp_path / "eval", episodes=1, max_steps=3, resolution=32, videos_per_task=0,
-             progress=False)  # fmt: skip
+    evaluate(
+        policy,
+        ["reach-v3"],
+        tmp_path / "eval",
+        episodes=1,
+        max_steps=3,
+        resolution=32,
+        videos_per_task=0,
+        progress=False,
+    )
     saved = json.loads((tmp_path / "eval" / "eval.json").read_text())
     p = saved["policy"]
-    assert p["path"] == str(ft.resolve()) and p["sha256"] == hashlib.sha256((ft / "model.safetensors").read_bytes()).hexdigest()
+    assert (
+        p["path"] == str(ft.resolve())
+        and p["sha256"] == hashlib.sha256((ft / "model.safetensors").read_bytes()).hexdigest()
+    )
     assert (p["variant"], p["preset"], p["seed"], p["init"], p["stage"]) == ("unilarn", "tiny", 3, None, "finetune")
     assert p["head"]["action_skip"] is True and p["head"]["action_context"] == "latents"
     assert set(saved["code"]) == {"commit", "dirty"} and saved["torch"] == torch.__version__ and saved["cpu"]
@@ -324,9 +376,18 @@ def demo_episode(t=14):
         y, x = 4 + (k * 2) % 22, 2 + k * 2
         rgb[k, y : y + 8, x : x + 8] = (250, 200, 40)
     actions = np.stack([np.cos(phase), np.sin(phase), np.cos(2 * phase), np.where(phase > 1.5, 1.0, -1.0)], 1)
-    return Episode(rgb=rgb, depth=np.full((t, 32, 32), 1.0, np.float32), actions=actions.astype(np.float32),
-                   states=np.zeros((t, 39), np.float32), success=np.arange(t) >= t - 2, instruction="do thing 0",
-                   task="task-0", fps=80, role="demo", index=0)  # fmt: skip
+    return Episode(
+        rgb=rgb,
+        depth=np.full((t, 32, 32), 1.0, np.float32),
+        actions=actions.astype(np.float32),
+        states=np.zeros((t, 39), np.float32),
+        success=np.arange(t) >= t - 2,
+        instruction="do thing 0",
+        task="task-0",
+        fps=80,
+        role="demo",
+        index=0,
+    )
 
 
 def test_policy_predicts_a_single_demo_back(tmp_path, text_dir):
@@ -355,10 +416,12 @@ def test_from_pretrained_gives_bit_identical_actions_in_a_new_process(data_and_l
     frames = np.random.default_rng(0).integers(0, 256, (2, 32, 32, 3), dtype=np.uint8)
     np.save(tmp_path / "frames.npy", frames)
     here = Policy.from_pretrained(run).act(frames, ["do thing 0", "do thing 1"])
-    code = (f"import numpy as np; from unilact.policy import Policy; "
-            f"p = Policy.from_pretrained({str(run)!r}); "
-            f"np.save({str(tmp_path / 'out.npy')!r}, p.act(np.load({str(tmp_path / 'frames.npy')!r}), "
-            f"['do thing 0', 'do thing 1']))")  # fmt: skip
+    code = (
+        f"import numpy as np; from unilact.policy import Policy; "
+        f"p = Policy.from_pretrained({str(run)!r}); "
+        f"np.save({str(tmp_path / 'out.npy')!r}, p.act(np.load({str(tmp_path / 'frames.npy')!r}), "
+        f"['do thing 0', 'do thing 1']))"
+    )
     subprocess.run([sys.executable, "-c", code], check=True)
     there = np.load(tmp_path / "out.npy")
     assert there.dtype == here.dtype and np.array_equal(there, here)
@@ -397,8 +460,9 @@ def test_pretrain_runs_as_two_ddp_processes(data_and_lam, text_dir, tmp_path):
     dataset, lam = data_and_lam
     pretrain(lam, dataset, tmp_path / "warm", stage_cfg(text_dir, steps=1), progress=False)  # labels made once
     out = tmp_path / "ddp"
-    mp.spawn(_ddp_pretrain, args=(2, _free_port(), str(dataset), str(lam), str(text_dir), str(out)), nprocs=2,
-             join=True)  # fmt: skip
+    mp.spawn(
+        _ddp_pretrain, args=(2, _free_port(), str(dataset), str(lam), str(text_dir), str(out)), nprocs=2, join=True
+    )
     a, b = (torch.load(out / f"state.rank{r}.pt") for r in (0, 1))
     for k in a:
         torch.testing.assert_close(a[k], b[k], rtol=0, atol=0, msg=f"{k} differs across ranks")
@@ -411,8 +475,9 @@ def _ddp_pretrain(rank, world, port, dataset, lam, text_dir, out):
 
     from unilact.train import stage2
 
-    os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), WORLD_SIZE=str(world), RANK=str(rank),
-                      LOCAL_RANK=str(rank))  # fmt: skip
+    os.environ.update(
+        MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), WORLD_SIZE=str(world), RANK=str(rank), LOCAL_RANK=str(rank)
+    )
     torch.set_num_threads(1)
     captured = {}
     original = stage2.train
@@ -453,8 +518,14 @@ def test_multi_task_model_uses_its_trained_multi_start_token_everywhere(text_dir
     fine-tuning) and decoding must start from it, never from the untrained per-target tokens."""
     model = tiny_model(text_dir, task="multi")
     rgb, texts, codes = inputs()
-    ask = lambda: (model(rgb, texts, "u", codes, True)["logits"]["u"], model.generate(rgb, texts)["codes"],  # noqa: E731
-                   model(rgb, texts, "multi", codes, True)["logits"]["u"])  # fmt: skip
+
+    def ask():
+        return (
+            model(rgb, texts, "u", codes, True)["logits"]["u"],
+            model.generate(rgb, texts)["codes"],
+            model(rgb, texts, "multi", codes, True)["logits"]["u"],
+        )
+
     before = ask()
     torch.testing.assert_close(before[0], before[2])  # one target = that head of the multi-task pass
     with torch.no_grad():
@@ -487,8 +558,11 @@ def test_finetune_init_refuses_architecture_overrides(data_and_lam, text_dir, tm
     cfg = stage_cfg(text_dir, steps=1)
     pre = pretrain(lam, dataset, tmp_path / "pre", cfg, progress=False)
     wider = dataclasses.replace(cfg, policy=dataclasses.replace(cfg.policy, width=64, heads=4))
-    with pytest.raises(ConfigError, match=r"policy.width=64 \(used: 32\), policy.heads=4 \(used: 2\): the "
-                                          r"architecture comes from the --init run"):  # fmt: skip
+    with pytest.raises(
+        ConfigError,
+        match=r"policy.width=64 \(used: 32\), policy.heads=4 \(used: 2\): the "
+        r"architecture comes from the --init run",
+    ):
         finetune(dataset, tmp_path / "ft-wide", wider, init=pre, progress=False)
     assert not (tmp_path / "ft-wide").exists()
     ft_only = dataclasses.replace(cfg, policy=dataclasses.replace(cfg.policy, latent_mask_prob=0.0, arm_weight=2.0))
@@ -497,8 +571,9 @@ def test_finetune_init_refuses_architecture_overrides(data_and_lam, text_dir, tm
 
 
 @pytest.mark.parametrize("pretrain_dim, pretrain_chunk", [(7, 5), (4, 3)])
-def test_finetune_on_another_embodiment_loads_everything_but_the_action_head(data_and_lam, text_dir, tmp_path,
-                                                                             monkeypatch, pretrain_dim, pretrain_chunk):  # fmt: skip
+def test_finetune_on_another_embodiment_loads_everything_but_the_action_head(
+    data_and_lam, text_dir, tmp_path, monkeypatch, pretrain_dim, pretrain_chunk
+):
     """Pretrained with 7-dim actions (another robot's dataset) or another chunk, fine-tuned with 4-dim
     actions and chunk 5: the GPT and latent weights are the init's, the action head is fresh, and it trains."""
     from test_lerobot import make_episode
@@ -507,8 +582,9 @@ def test_finetune_on_another_embodiment_loads_everything_but_the_action_head(dat
 
     dataset, lam = data_and_lam
     rng = np.random.default_rng(2)
-    other = write_dataset(tmp_path / "robot7", [make_episode(rng, t=18, index=i, action_dim=pretrain_dim)
-                                                for i in range(4)])  # fmt: skip
+    other = write_dataset(
+        tmp_path / "robot7", [make_episode(rng, t=18, index=i, action_dim=pretrain_dim) for i in range(4)]
+    )
     cfg = stage_cfg(text_dir, steps=2)
     cfg.finetune = dataclasses.replace(cfg.finetune, seed=1)  # a fresh head is not the pretraining run's init
     pre_cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, action_chunk=pretrain_chunk))
@@ -528,8 +604,14 @@ def test_finetune_on_another_embodiment_loads_everything_but_the_action_head(dat
 
     pretrained, tuned = load_file(str(pre / "model.safetensors")), load_file(str(ft / "model.safetensors"))
     head = [k for k in at_start if k.startswith(ACTION_HEAD)]
-    assert {k.split(".")[0] for k in head} == {"action_queries", "action_mlp", "arm_head", "gripper_head",
-                                               "arm_mean", "arm_std"}  # fmt: skip
+    assert {k.split(".")[0] for k in head} == {
+        "action_queries",
+        "action_mlp",
+        "arm_head",
+        "gripper_head",
+        "arm_mean",
+        "arm_std",
+    }
     for k, v in at_start.items():
         if k in head:  # fresh: another shape, or at the fine-tuning run's own init
             assert v.shape != pretrained[k].shape or not torch.equal(v, pretrained[k]), k
@@ -548,8 +630,11 @@ def test_stages_2_3_refuse_data_settings_their_lams_labels_fix(data_and_lam, tex
     dataset, lam = data_and_lam
     cfg = stage_cfg(text_dir, steps=1)
     cfg.data = dataclasses.replace(cfg.data, **{key: value})
-    with pytest.raises(ConfigError, match=rf"data.{key}={value!r} \(used: .*\): stages 2-3 read the cache and "
-                                          "labels of the LAM run"):  # fmt: skip
+    with pytest.raises(
+        ConfigError,
+        match=rf"data.{key}={value!r} \(used: .*\): stages 2-3 read the cache and "
+        "labels of the LAM run",
+    ):
         pretrain(lam, dataset, tmp_path / "pre", cfg, progress=False)
     with pytest.raises(ConfigError, match=rf"data.{key}={value!r}"):
         finetune(dataset, tmp_path / "ft", cfg, lam_run=lam, progress=False)
@@ -566,8 +651,11 @@ def test_no_latent_run_with_other_data_settings_cannot_wipe_the_lams_labels(data
     ensure_labels(lam, dataset, progress=False)
     cfg = stage_cfg(text_dir, steps=1)
     cfg.data = dataclasses.replace(cfg.data, resolution=16)
-    with pytest.raises(DatasetError, match=r"holds the latent labels of .*data.resolution=16 \(the cache's: 32\) "
-                                           "would delete them"):  # fmt: skip
+    with pytest.raises(
+        DatasetError,
+        match=r"holds the latent labels of .*data.resolution=16 \(the cache's: 32\) "
+        "would delete them",
+    ):
         finetune(dataset, tmp_path / "ft-none", cfg, progress=False)
     cache = FrameCache(default_cache_dir(dataset))
     assert cache.resolution == 32 and cache.label_set(default_label_set(lam)) is not None
@@ -621,8 +709,10 @@ def test_every_variant_fine_tunes_on_the_same_frames(data_and_lam, text_dir, tmp
     """With latents the last H frames of a demo have no label; they still supervise the actions."""
     dataset, lam = data_and_lam
     cfg = stage_cfg(text_dir, steps=1)
-    runs = {"lam": finetune(dataset, tmp_path / "lam", cfg, lam_run=lam, progress=False),
-            "none": finetune(dataset, tmp_path / "none", cfg, progress=False)}  # fmt: skip
+    runs = {
+        "lam": finetune(dataset, tmp_path / "lam", cfg, lam_run=lam, progress=False),
+        "none": finetune(dataset, tmp_path / "none", cfg, progress=False),
+    }
     meta = {k: json.loads((r / "config.json").read_text()) for k, r in runs.items()}
     cache = FrameCache(default_cache_dir(dataset))
     frames = sum(cache.episodes[i]["length"] for i in meta["none"]["train_episodes"])
@@ -640,8 +730,9 @@ def test_unlabelled_frames_add_no_latent_loss_and_act_without_latents(text_dir):
     loss, _, _ = latent_loss(model, labelled, "s", "u")
     partly = {**labelled, "targets": {"s/z_unified": torch.cat([codes[:2], torch.full_like(codes[2:], -1)])}}
     loss_partly, logs, _ = latent_loss(model, partly, "s", "u")
-    first_two, _, _ = latent_loss(model, {**labelled, "rgb": rgb[:2], "instruction": texts[:2],
-                                          "targets": {"s/z_unified": codes[:2]}}, "s", "u")  # fmt: skip
+    first_two, _, _ = latent_loss(
+        model, {**labelled, "rgb": rgb[:2], "instruction": texts[:2], "targets": {"s/z_unified": codes[:2]}}, "s", "u"
+    )
     torch.testing.assert_close(loss_partly, first_two * 2 / 3)  # the fixed denominator: all B x N slots
     assert loss_partly < loss and 0 <= logs["acc_u"] <= 1
     batch = {"rgb": rgb, "latent_valid": torch.tensor([True, False, True])}
@@ -666,22 +757,33 @@ def test_eval_samples_sets_how_many_windows_stages_2_and_3_evaluate(data_and_lam
     monkeypatch.setattr(stage2, "latent_accuracy", recording(stage2.latent_accuracy))
     monkeypatch.setattr(stage3, "action_metrics", recording(stage3.action_metrics))
     cfg = stage_cfg(text_dir, steps=2)
-    cfg = dataclasses.replace(cfg, pretrain=dataclasses.replace(cfg.pretrain, eval_samples=3),
-                              finetune=dataclasses.replace(cfg.finetune, eval_samples=2))  # fmt: skip
-    finetune(dataset, tmp_path / "ft", cfg, init=pretrain(lam, dataset, tmp_path / "pre", cfg, progress=False),
-             progress=False)  # fmt: skip
+    cfg = dataclasses.replace(
+        cfg,
+        pretrain=dataclasses.replace(cfg.pretrain, eval_samples=3),
+        finetune=dataclasses.replace(cfg.finetune, eval_samples=2),
+    )
+    finetune(
+        dataset,
+        tmp_path / "ft",
+        cfg,
+        init=pretrain(lam, dataset, tmp_path / "pre", cfg, progress=False),
+        progress=False,
+    )
     assert sizes == [3, 2]
 
 
-def test_held_out_episodes_without_labelled_frames_leave_the_evaluation_on_training_frames(text_dir, tmp_path,
-                                                                                            monkeypatch):  # fmt: skip
+def test_held_out_episodes_without_labelled_frames_leave_the_evaluation_on_training_frames(
+    text_dir, tmp_path, monkeypatch
+):
     """A held-out set whose episodes are all shorter than H (no latent labels) must not crash the
     end of pretraining; the held-out metrics then come from the training frames."""
     import unilact.train.stage2 as stage2
     from test_lerobot import make_episode
 
     rng = np.random.default_rng(0)
-    eps = [make_episode(rng, t=t, index=i, role=r) for i, (t, r) in enumerate(((18, "demo"), (18, "video"), (2, "video")))]
+    eps = [
+        make_episode(rng, t=t, index=i, role=r) for i, (t, r) in enumerate(((18, "demo"), (18, "video"), (2, "video")))
+    ]
     dataset = write_dataset(tmp_path / "ds", eps)
     lam = train_lam(dataset, tmp_path / "lam", tiny_cfg(steps=2, holdout=0.0), progress=False)
     monkeypatch.setattr(stage2, "split_episodes", lambda cache, *a, **k: ([0, 1], [2]))

@@ -141,9 +141,18 @@ def test_expert_double_succeeds_on_reach(tmp_path, expert_envs):
 def test_zero_policy_fails_and_replans_every_execute_steps(tmp_path):
     policy = ConstantPolicy(chunk=5)
     result = evaluate(
-        policy, ["reach-v3", "drawer-close-v3"], tmp_path, episodes=2, seen_tasks=["reach-v3"], max_steps=9,
-        execute=2, seed=3, videos_per_task=1, resolution=RES, progress=False,
-    )  # fmt: skip
+        policy,
+        ["reach-v3", "drawer-close-v3"],
+        tmp_path,
+        episodes=2,
+        seen_tasks=["reach-v3"],
+        max_steps=9,
+        execute=2,
+        seed=3,
+        videos_per_task=1,
+        resolution=RES,
+        progress=False,
+    )
     reach, drawer = result["tasks"]["reach-v3"], result["tasks"]["drawer-close-v3"]
     assert reach["successes"] == 0 and reach["rate"] == 0.0 and reach["mean_steps"] == 9
     assert reach["ci95"] == pytest.approx([0.0, wilson(0, 2)[1]])
@@ -169,9 +178,17 @@ def test_num_envs_2_matches_num_envs_1(tmp_path, expert_envs):
     for n in (1, 2):
         policy = ExpertDouble(chunk=2)
         runs[n] = evaluate(
-            policy, ["reach"], tmp_path / str(n), episodes=3, max_steps=40, num_envs=n, videos_per_task=0,
-            resolution=RES, instructions="held_out", progress=False,
-        )  # fmt: skip
+            policy,
+            ["reach"],
+            tmp_path / str(n),
+            episodes=3,
+            max_steps=40,
+            num_envs=n,
+            videos_per_task=0,
+            resolution=RES,
+            instructions="held_out",
+            progress=False,
+        )
         batch_sizes = {shape[0] for shape, _, _ in policy.calls}
         assert max(batch_sizes) == n  # vectorised: one call for the whole batch
     one, two = (runs[n]["tasks"]["reach-v3"]["per_episode"] for n in (1, 2))
@@ -183,14 +200,39 @@ def test_num_envs_2_matches_num_envs_1(tmp_path, expert_envs):
 
 def test_bad_arguments(tmp_path):
     with pytest.raises(ConfigError, match="execute=7 but the policy returns chunks of 5"):
-        evaluate(ConstantPolicy(5), ["reach"], tmp_path, episodes=1, max_steps=3, execute=7, resolution=RES,
-                 videos_per_task=0, progress=False)  # fmt: skip
+        evaluate(
+            ConstantPolicy(5),
+            ["reach"],
+            tmp_path,
+            episodes=1,
+            max_steps=3,
+            execute=7,
+            resolution=RES,
+            videos_per_task=0,
+            progress=False,
+        )
     with pytest.raises(UnilactError, match=r"returned shape \(1, 5, 7\); expected \(1, k, 4\)"):
-        evaluate(ConstantPolicy(5, dim=7), ["reach"], tmp_path, episodes=1, max_steps=3, resolution=RES,
-                 videos_per_task=0, progress=False)  # fmt: skip
+        evaluate(
+            ConstantPolicy(5, dim=7),
+            ["reach"],
+            tmp_path,
+            episodes=1,
+            max_steps=3,
+            resolution=RES,
+            videos_per_task=0,
+            progress=False,
+        )
     with pytest.raises(UnilactError, match="non-finite"):
-        evaluate(ConstantPolicy(5, value=np.nan), ["reach"], tmp_path, episodes=1, max_steps=3, resolution=RES,
-                 videos_per_task=0, progress=False)  # fmt: skip
+        evaluate(
+            ConstantPolicy(5, value=np.nan),
+            ["reach"],
+            tmp_path,
+            episodes=1,
+            max_steps=3,
+            resolution=RES,
+            videos_per_task=0,
+            progress=False,
+        )
     with pytest.raises(ConfigError, match="max_steps=600 exceeds Meta-World's episode cap of 500"):
         evaluate(ConstantPolicy(), ["reach"], tmp_path, episodes=1, max_steps=600, resolution=RES, progress=False)
     with pytest.raises(ConfigError, match="unknown instructions mode 'heldout'"):

@@ -63,8 +63,11 @@ def test_held_out_checks_know_a_dataset_by_its_content_wherever_it_lies(tmp_path
     shutil.copytree(data, copy)  # new modification times, the same files
     lam = tmp_path / "lam"
     lam.mkdir()
-    for info in ({"dataset": str(data)}, {"dataset": str(tmp_path / "gone"), "dataset_fingerprint": content_fingerprint(data)},
-                 {}):  # fmt: skip
+    for info in (
+        {"dataset": str(data)},
+        {"dataset": str(tmp_path / "gone"), "dataset_fingerprint": content_fingerprint(data)},
+        {},
+    ):
         (lam / "config.json").write_text(json.dumps({**info, "train_episodes": [0, 1, 2, 3]}))
         with pytest.raises(UnilactError, match=r"the LAM run trained on episodes \[2, 3\] that stage 3 holds out"):
             check_held_out_unseen([2, 3], lam, None, copy)
@@ -72,8 +75,9 @@ def test_held_out_checks_know_a_dataset_by_its_content_wherever_it_lies(tmp_path
     check_held_out_unseen([2, 3], lam, None, copy)  # another dataset: its episode numbers are other episodes
 
 
-def test_the_policy_carries_its_training_camera_to_evaluate_the_server_and_the_robot_loop(data_and_lam, text_dir,
-                                                                                          tmp_path):  # fmt: skip
+def test_the_policy_carries_its_training_camera_to_evaluate_the_server_and_the_robot_loop(
+    data_and_lam, text_dir, tmp_path
+):
     """Its config.json records the camera of its frames; `evaluate`, the server's metadata and
     examples/robot_loop.py use it by default, and a camera other than it is named."""
     import importlib.util
@@ -92,8 +96,9 @@ def test_the_policy_carries_its_training_camera_to_evaluate_the_server_and_the_r
     run = finetune(data, tmp_path / "ft", stage_cfg(text_dir, steps=1), progress=False)
     assert json.loads((run / "config.json").read_text())["camera"] == {"name": "near", "resolution": 48}
     policy = Policy.from_pretrained(run)
-    result = evaluate(policy, ["reach-v3"], tmp_path / "eval", episodes=1, max_steps=2, videos_per_task=0,
-                      progress=False)  # fmt: skip
+    result = evaluate(
+        policy, ["reach-v3"], tmp_path / "eval", episodes=1, max_steps=2, videos_per_task=0, progress=False
+    )
     s = result["settings"]
     assert (s["camera"], s["resolution"], s["policy_camera"]) == ("near", 48, {"name": "near", "resolution": 48})
     metadata = policy_metadata(policy, "observation/image", "prompt", None)

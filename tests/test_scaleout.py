@@ -87,8 +87,12 @@ def test_two_gloo_processes_match_one_process(bundle, tmp_path, chunk):
     cfg = deterministic_cfg(text_dir, chunk=chunk)
     one = finetune(dataset, tmp_path / "one", cfg, lam_run=lam, progress=False)
     two = tmp_path / "two"
-    mp.spawn(_ddp_finetune, args=(2, _free_port(), str(dataset), str(lam), str(text_dir), str(two), chunk),
-             nprocs=2, join=True)  # fmt: skip
+    mp.spawn(
+        _ddp_finetune,
+        args=(2, _free_port(), str(dataset), str(lam), str(text_dir), str(two), chunk),
+        nprocs=2,
+        join=True,
+    )
     a, b = load_file(str(one / "model.safetensors")), load_file(str(two / "model.safetensors"))
     assert a.keys() == b.keys()
     rest, keys = weight_diffs(a, b)
@@ -100,8 +104,9 @@ def test_two_gloo_processes_match_one_process(bundle, tmp_path, chunk):
 def _ddp_finetune(rank, world, port, dataset, lam, text_dir, out, chunk):
     import os
 
-    os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), WORLD_SIZE=str(world), RANK=str(rank),
-                      LOCAL_RANK=str(rank))  # fmt: skip
+    os.environ.update(
+        MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), WORLD_SIZE=str(world), RANK=str(rank), LOCAL_RANK=str(rank)
+    )
     torch.set_num_threads(1)
     finetune(dataset, Path(out), deterministic_cfg(text_dir, chunk=chunk), lam_run=lam, progress=False)
     torch.distributed.barrier()
@@ -130,10 +135,10 @@ def test_bf16_autocast_on_cpu_trains_with_finite_losses(bundle, tmp_path, monkey
     assert dtypes[:3] == [torch.bfloat16] * 3
 
 
-@pytest.mark.parametrize(("precision", "kernels", "warns"), [("bf16", False, True), ("bf16", True, False),
-                                                             ("fp32", False, False)])  # fmt: skip
-def test_bf16_on_a_cpu_that_emulates_it_warns_naming_the_key(tmp_path, monkeypatch, caplog, precision, kernels,
-                                                             warns):  # fmt: skip
+@pytest.mark.parametrize(
+    ("precision", "kernels", "warns"), [("bf16", False, True), ("bf16", True, False), ("fp32", False, False)]
+)
+def test_bf16_on_a_cpu_that_emulates_it_warns_naming_the_key(tmp_path, monkeypatch, caplog, precision, kernels, warns):
     """On an AVX2-only CPU bf16 autocast ran 10x slower than fp32 (docs/policy.md): the loop says so, once."""
     monkeypatch.setattr(loop, "cpu_has_bf16_kernels", lambda: kernels)
 

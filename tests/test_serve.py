@@ -113,12 +113,18 @@ class MeanPolicy:
 
 def test_protocol_round_trip_of_arrays_scalars_and_nested_maps():
     obj = {
-        "u8": frames(1)[0], "f4": np.linspace(0, 1, 7, dtype=np.float32), "f8be": np.arange(4, dtype=">f8"),
-        "bool": np.array([True, False]), "i64": np.arange(-3, 3).reshape(2, 3), "empty": np.zeros((0, 5), np.int16),
-        "zero_d": np.array(2.5), "strided": np.arange(20, dtype=np.int32).reshape(4, 5)[:, ::2],
+        "u8": frames(1)[0],
+        "f4": np.linspace(0, 1, 7, dtype=np.float32),
+        "f8be": np.arange(4, dtype=">f8"),
+        "bool": np.array([True, False]),
+        "i64": np.arange(-3, 3).reshape(2, 3),
+        "empty": np.zeros((0, 5), np.int16),
+        "zero_d": np.array(2.5),
+        "strided": np.arange(20, dtype=np.int32).reshape(4, 5)[:, ::2],
         "scalars": [np.float32(1.25), np.int64(-7), np.bool_(True), np.uint8(255)],
-        "nested": {"a": [1, "two", None, {"b": np.float16(0.5)}], "bytes": b"\x00\x01"}, "text": "open the drawer",
-    }  # fmt: skip
+        "nested": {"a": [1, "two", None, {"b": np.float16(0.5)}], "bytes": b"\x00\x01"},
+        "text": "open the drawer",
+    }
     back = unpackb(packb(obj))
     assert back.keys() == obj.keys()
     for key in ("u8", "f4", "f8be", "bool", "i64", "empty", "zero_d", "strided"):
@@ -135,22 +141,25 @@ def _ext(**fields):
     return msgpack.packb({b"__ndarray__": True, **{k.encode(): v for k, v in fields.items()}}, use_bin_type=True)
 
 
-@pytest.mark.parametrize("data, match", [
-    (b"\xc1\x00junk", "not a msgpack message"),
-    (b"", "not a msgpack message"),
-    (msgpack.packb(1) + b"trailing", "not a msgpack message"),
-    (_ext(data=b"\x80\x04N.", dtype="|O", shape=[1]), "'|O'.*refused"),  # a pickle, never loaded
-    (_ext(data=b"\x00" * 8, dtype="|V8", shape=[1]), "refused"),
-    (_ext(data=b"\x00" * 8, dtype="<c8", shape=[1]), "refused"),
-    (_ext(data=b"\x00" * 8, dtype="<i4,<i4", shape=[1]), "refused"),
-    (_ext(data=b"\x00" * 8, dtype="nonsense", shape=[1]), "not a numpy dtype"),
-    (_ext(data=b"\x00" * 8, dtype="<f4", shape=[3]), "needs 12 bytes"),
-    (_ext(data=b"\x00" * 8, dtype="<f4", shape=[-2, -1]), "non-negative"),
-    (_ext(data=b"\x00" * 8, dtype="<f4"), "b'shape' is missing"),
-    (_ext(data="text", dtype="<f4", shape=[1]), "must be bytes"),
-    (msgpack.packb({b"__npgeneric__": True, b"data": 300, b"dtype": "|u1"}), "does not fit"),
-    (msgpack.packb(msgpack.ExtType(1, b"x")), "extension type 1"),
-])  # fmt: skip
+@pytest.mark.parametrize(
+    "data, match",
+    [
+        (b"\xc1\x00junk", "not a msgpack message"),
+        (b"", "not a msgpack message"),
+        (msgpack.packb(1) + b"trailing", "not a msgpack message"),
+        (_ext(data=b"\x80\x04N.", dtype="|O", shape=[1]), "'|O'.*refused"),  # a pickle, never loaded
+        (_ext(data=b"\x00" * 8, dtype="|V8", shape=[1]), "refused"),
+        (_ext(data=b"\x00" * 8, dtype="<c8", shape=[1]), "refused"),
+        (_ext(data=b"\x00" * 8, dtype="<i4,<i4", shape=[1]), "refused"),
+        (_ext(data=b"\x00" * 8, dtype="nonsense", shape=[1]), "not a numpy dtype"),
+        (_ext(data=b"\x00" * 8, dtype="<f4", shape=[3]), "needs 12 bytes"),
+        (_ext(data=b"\x00" * 8, dtype="<f4", shape=[-2, -1]), "non-negative"),
+        (_ext(data=b"\x00" * 8, dtype="<f4"), "b'shape' is missing"),
+        (_ext(data="text", dtype="<f4", shape=[1]), "must be bytes"),
+        (msgpack.packb({b"__npgeneric__": True, b"data": 300, b"dtype": "|u1"}), "does not fit"),
+        (msgpack.packb(msgpack.ExtType(1, b"x")), "extension type 1"),
+    ],
+)
 def test_protocol_refuses_malformed_and_unsafe_messages(data, match):
     with pytest.raises(ProtocolError, match=match):
         unpackb(data)
@@ -162,17 +171,20 @@ def test_packing_refuses_object_and_complex_arrays():
             packb(bad)
 
 
-@pytest.mark.parametrize("obs, match", [
-    ([1, 2], "must be a map"),
-    ({PROMPT: "x"}, "'observation/image': missing"),
-    ({IMG: np.zeros((8, 8, 3), np.uint8)}, "'prompt': missing"),
-    ({IMG: np.zeros((8, 8, 3), np.float32), PROMPT: "x"}, "'observation/image': expected dtype uint8, got float32"),
-    ({IMG: np.zeros((3, 8, 8), np.uint8), PROMPT: "x"}, r"'observation/image': expected shape \(H, W, 3\)"),
-    ({IMG: np.zeros((0, 8, 3), np.uint8), PROMPT: "x"}, "expected shape"),
-    ({IMG: [[1, 2, 3]], PROMPT: "x"}, "got list"),
-    ({IMG: np.zeros((8, 8, 3), np.uint8), PROMPT: 3}, "'prompt': expected a non-empty instruction string"),
-    ({IMG: np.zeros((8, 8, 3), np.uint8), PROMPT: " "}, "'prompt'"),
-])  # fmt: skip
+@pytest.mark.parametrize(
+    "obs, match",
+    [
+        ([1, 2], "must be a map"),
+        ({PROMPT: "x"}, "'observation/image': missing"),
+        ({IMG: np.zeros((8, 8, 3), np.uint8)}, "'prompt': missing"),
+        ({IMG: np.zeros((8, 8, 3), np.float32), PROMPT: "x"}, "'observation/image': expected dtype uint8, got float32"),
+        ({IMG: np.zeros((3, 8, 8), np.uint8), PROMPT: "x"}, r"'observation/image': expected shape \(H, W, 3\)"),
+        ({IMG: np.zeros((0, 8, 3), np.uint8), PROMPT: "x"}, "expected shape"),
+        ({IMG: [[1, 2, 3]], PROMPT: "x"}, "got list"),
+        ({IMG: np.zeros((8, 8, 3), np.uint8), PROMPT: 3}, "'prompt': expected a non-empty instruction string"),
+        ({IMG: np.zeros((8, 8, 3), np.uint8), PROMPT: " "}, "'prompt'"),
+    ],
+)
 def test_requests_are_validated_with_errors_naming_the_key(obs, match):
     with pytest.raises(RequestError, match=match):
         parse_request(obs)
@@ -231,8 +243,14 @@ def test_remote_actions_equal_in_process_act(port, policy):
 
 def raw_request(port, payload):
     """Send one raw frame -> ("reply", dict) or ("error", text frame, close code) or ("closed", None, code)."""
-    with connect(f"ws://127.0.0.1:{port}", additional_headers={"Authorization": f"Api-Key {KEY}"},
-                 compression=None, max_size=None, proxy=None, open_timeout=30) as ws:  # fmt: skip
+    with connect(
+        f"ws://127.0.0.1:{port}",
+        additional_headers={"Authorization": f"Api-Key {KEY}"},
+        compression=None,
+        max_size=None,
+        proxy=None,
+        open_timeout=30,
+    ) as ws:
         unpackb(ws.recv(timeout=30))  # the metadata frame
         try:
             ws.send(payload)
@@ -323,8 +341,12 @@ def test_batching_queue_answers_each_client_with_its_own_frame():
 
         def client_run(c):
             with PolicyClient("127.0.0.1", port) as client:
-                return [client.infer({IMG: np.full((8, 8, 3), 10 * c + i, np.uint8),
-                                      PROMPT: "shift" if c % 2 else "stay"})["actions"] for i in range(4)]  # fmt: skip
+                return [
+                    client.infer({IMG: np.full((8, 8, 3), 10 * c + i, np.uint8), PROMPT: "shift" if c % 2 else "stay"})[
+                        "actions"
+                    ]
+                    for i in range(4)
+                ]
 
         with ThreadPoolExecutor(6) as pool:
             got = list(pool.map(client_run, range(6)))
@@ -447,10 +469,15 @@ def test_model_package_loads_in_a_fresh_process_without_its_data(trained, tmp_pa
     for path in (dataset, lam, run):
         shutil.rmtree(path)
     np.save(tmp_path / "rgb.npy", rgb)
-    code = ("import numpy as np, sys; from unilact.policy import Policy; p = Policy.from_pretrained(sys.argv[1]); "
-            "np.save(sys.argv[3], p.act(np.load(sys.argv[2]), ['open the drawer', 'push']))")  # fmt: skip
-    subprocess.run([sys.executable, "-c", code, str(package), str(tmp_path / "rgb.npy"), str(tmp_path / "out.npy")],
-                   check=True, cwd=tmp_path)  # fmt: skip
+    code = (
+        "import numpy as np, sys; from unilact.policy import Policy; p = Policy.from_pretrained(sys.argv[1]); "
+        "np.save(sys.argv[3], p.act(np.load(sys.argv[2]), ['open the drawer', 'push']))"
+    )
+    subprocess.run(
+        [sys.executable, "-c", code, str(package), str(tmp_path / "rgb.npy"), str(tmp_path / "out.npy")],
+        check=True,
+        cwd=tmp_path,
+    )
     assert np.array_equal(np.load(tmp_path / "out.npy"), here)
 
 
@@ -487,8 +514,9 @@ def test_loopback_robot_loop_matches_in_process_eval(monkeypatch, tmp_path):
     try:
         with PolicyClient("127.0.0.1", port) as client:
             remote = per_episode(evaluate(RemotePolicy(client), ["reach-v3"], tmp_path / "remote", **EVAL))
-            loop = load_example().run(client, "reach-v3", 2, 45, 0, camera="workspace", resolution=32,
-                                      env_cls=RecordingEnv)  # the double records no camera: named here
+            loop = load_example().run(
+                client, "reach-v3", 2, 45, 0, camera="workspace", resolution=32, env_cls=RecordingEnv
+            )  # the double records no camera: named here
     finally:
         server.stop()
     assert remote == here and [(r["success"], r["steps"]) for r in loop] == here
@@ -504,6 +532,7 @@ def test_loopback_eval_with_the_tiny_policy_matches_in_process(port, policy, tmp
 
 
 def test_robot_loop_example_help():
-    out = subprocess.run([sys.executable, str(ROOT / "examples" / "robot_loop.py"), "--help"], capture_output=True,
-                         text=True, check=True)  # fmt: skip
+    out = subprocess.run(
+        [sys.executable, str(ROOT / "examples" / "robot_loop.py"), "--help"], capture_output=True, text=True, check=True
+    )
     assert "--policy" in out.stdout and "--actions-per-query" in out.stdout

@@ -8,8 +8,13 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def bash(script: str, cwd: Path) -> subprocess.CompletedProcess:
-    return subprocess.run(["bash", "-c", f"set -euo pipefail; source {ROOT}/scripts/side_venv.sh; {script}"],
-                          cwd=cwd, capture_output=True, text=True, timeout=60)
+    return subprocess.run(
+        ["bash", "-c", f"set -euo pipefail; source {ROOT}/scripts/side_venv.sh; {script}"],
+        cwd=cwd,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
 
 
 def fake_venv(path: Path, pip_exit: int) -> None:
@@ -22,8 +27,11 @@ def fake_venv(path: Path, pip_exit: int) -> None:
 def test_stamp_round_trip(tmp_path):
     v = tmp_path / "v"
     v.mkdir()
-    r = bash(f'venv_stale lab {v} "a==1 b==2" && echo stale; venv_stamp lab {v} "a==1 b==2"; '
-             f'venv_stale lab {v} "a==1 b==2" || echo fresh; venv_stale lab {v} "a==1 b==3" && echo other', tmp_path)
+    r = bash(
+        f'venv_stale lab {v} "a==1 b==2" && echo stale; venv_stamp lab {v} "a==1 b==2"; '
+        f'venv_stale lab {v} "a==1 b==2" || echo fresh; venv_stale lab {v} "a==1 b==3" && echo other',
+        tmp_path,
+    )
     assert r.returncode == 0, r.stderr
     assert r.stdout.split() == ["stale", "fresh", "other"]
     assert (v / ".unilact-lab").read_text() == "a==1 b==2\n"  # the name the scripts' venvs already carry

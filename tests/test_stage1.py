@@ -15,17 +15,32 @@ from unilact.errors import ConfigError
 from unilact.models.unilarn import UniLARN
 from unilact.train.stage1 import label_dataset, load_lam, train_lam
 
-TINY = dict(image_size=32, patch=8, fdm_patch=8, width=32, enc_width=32, fdm_width=32, heads=2, enc_heads=2,
-            fdm_heads=2, idm_depth=1, enc_depth=1, fdm_depth=1, queries=4, codebook_size=16,
-            unified_codebook_size=16)  # fmt: skip
+TINY = dict(
+    image_size=32,
+    patch=8,
+    fdm_patch=8,
+    width=32,
+    enc_width=32,
+    fdm_width=32,
+    heads=2,
+    enc_heads=2,
+    fdm_heads=2,
+    idm_depth=1,
+    enc_depth=1,
+    fdm_depth=1,
+    queries=4,
+    codebook_size=16,
+    unified_codebook_size=16,
+)
 
 
 def tiny_cfg(mode="unilarn", steps=6, holdout=0.34, **train) -> Config:
     return Config(
         data=DataConfig(resolution=32, frame_offset=2, augment_shift=2, holdout=holdout),
         lam=LAMConfig(mode=mode, **TINY),
-        lam_train=TrainConfig(steps=steps, batch_size=8, warmup_steps=2, eval_every=3, ckpt_every=3, log_every=1,
-                              **train),  # fmt: skip
+        lam_train=TrainConfig(
+            steps=steps, batch_size=8, warmup_steps=2, eval_every=3, ckpt_every=3, log_every=1, **train
+        ),
     )
 
 
@@ -36,8 +51,16 @@ def dataset(tmp_path_factory):
     return write_dataset(tmp_path_factory.mktemp("s1") / "ds", eps)
 
 
-@pytest.mark.parametrize("mode, codes", [("unilarn", {"rgb", "depth", "unified"}), ("unified", {"unified"}),
-                                          ("rgb", {"rgb"}), ("depth", {"depth"}), ("rgb+depth", {"rgb", "depth"})])  # fmt: skip
+@pytest.mark.parametrize(
+    "mode, codes",
+    [
+        ("unilarn", {"rgb", "depth", "unified"}),
+        ("unified", {"unified"}),
+        ("rgb", {"rgb"}),
+        ("depth", {"depth"}),
+        ("rgb+depth", {"rgb", "depth"}),
+    ],
+)
 def test_modes_produce_their_codes(mode, codes):
     torch.manual_seed(0)
     model = UniLARN(LAMConfig(mode=mode, **TINY))
@@ -151,8 +174,13 @@ def test_a_kill_mid_checkpoint_leaves_no_partial_file_once_resumed(dataset, tmp_
     run, preset = tmp_path / "run", tmp_path / "tiny.yaml"
     preset.write_text(dump_yaml(tiny_cfg(steps=6)))
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    killed = subprocess.run([sys.executable, "-c", KILL_MID_CHECKPOINT, str(dataset), str(run), str(preset)],
-                            capture_output=True, text=True, env=env, timeout=300)  # fmt: skip
+    killed = subprocess.run(
+        [sys.executable, "-c", KILL_MID_CHECKPOINT, str(dataset), str(run), str(preset)],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=300,
+    )
     assert killed.returncode == -9, killed.stderr[-2000:]
     left = list((run / "checkpoints").glob("last.pt.tmp-*"))
     assert len(left) == 1 and left[0].read_bytes() == b"partial"
@@ -218,8 +246,9 @@ def _ddp_check(rank, world, port, dataset, out):
 
     from unilact.train import stage1
 
-    os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), WORLD_SIZE=str(world), RANK=str(rank),
-                      LOCAL_RANK=str(rank))  # fmt: skip
+    os.environ.update(
+        MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), WORLD_SIZE=str(world), RANK=str(rank), LOCAL_RANK=str(rank)
+    )
     torch.set_num_threads(1)
     captured = {}
     original = stage1.train
@@ -276,8 +305,9 @@ def test_info_paper_preset(capsys):
     assert "stage 1 UniLARN (unilarn, encoder mae): 230.40 M trainable, 303.30 M frozen" in out
 
 
-@pytest.mark.parametrize("mode, weight", [("rgb", 0.003), ("rgb+depth", 0.003), ("depth", 0.0), ("unified", 0.0),
-                                           ("unilarn", 0.0)])  # fmt: skip
+@pytest.mark.parametrize(
+    "mode, weight", [("rgb", 0.003), ("rgb+depth", 0.003), ("depth", 0.0), ("unified", 0.0), ("unilarn", 0.0)]
+)
 def test_codebook_diversity_is_on_where_rgb_alone_feeds_a_codebook(mode, weight):
     from unilact.models.unilarn import diversity_weight
 
@@ -306,7 +336,9 @@ def test_vq_estimator_is_the_configured_one(estimator):
 
 def test_vq_estimator_defaults_to_the_papers_straight_through():
     assert LAMConfig().vq_estimator == "ste"
-    assert not any(m.rotation_trick for m in UniLARN(LAMConfig(**TINY)).modules() if type(m).__name__ == "VectorQuantize")
+    assert not any(
+        m.rotation_trick for m in UniLARN(LAMConfig(**TINY)).modules() if type(m).__name__ == "VectorQuantize"
+    )
     with pytest.raises(ConfigError, match="vq_estimator='gumbel'"):
         LAMConfig(vq_estimator="gumbel")
 

@@ -32,7 +32,9 @@ from unilact.study import (
 
 def fake_cache(per_task: dict[str, tuple[int, int]]):
     """A stand-in with `.episodes` only: per task (demos, videos), interleaved as a collector writes them."""
-    eps = [{"task_name": t, "role": "demo" if k < d else "video"} for t, (d, v) in per_task.items() for k in range(d + v)]
+    eps = [
+        {"task_name": t, "role": "demo" if k < d else "video"} for t, (d, v) in per_task.items() for k in range(d + v)
+    ]
     return SimpleNamespace(episodes=eps)
 
 
@@ -51,7 +53,8 @@ def test_demo_cap_is_per_task_nested_and_never_touches_held_out_episodes():
     everything, held_all = split_episodes(cache, 0.15, seed=0)
     capped = cap_demos(cache, everything, 3)
     assert [i for i in capped if cache.episodes[i]["role"] == "video"] == [
-        i for i in everything if cache.episodes[i]["role"] == "video"]  # fmt: skip
+        i for i in everything if cache.episodes[i]["role"] == "video"
+    ]
     assert set(held) <= set(held_all)
 
 
@@ -139,7 +142,11 @@ def test_study_config_section_and_misspelt_keys():
 def test_cell_configs_vary_seed_budget_and_steps():
     cfg = study_config(load_config("smoke"))
     uni, none, none_ft = (cell_config(cfg, Cell(v, 1, 1)) for v in ("unilact", "none", "none-ft"))
-    assert uni.lam.mode == "unilarn" and (uni.pretrain.seed, uni.finetune.seed, uni.finetune.demos_per_task) == (1, 1, 1)
+    assert uni.lam.mode == "unilarn" and (uni.pretrain.seed, uni.finetune.seed, uni.finetune.demos_per_task) == (
+        1,
+        1,
+        1,
+    )
     assert none.finetune.steps == cfg.pretrain.steps + cfg.finetune.steps  # the same total optimiser steps
     assert none_ft.finetune.steps == cfg.finetune.steps  # the same action steps
     assert cell_config(cfg, Cell("rgb", "all", 0)).finetune.demos_per_task is None
@@ -156,10 +163,18 @@ def test_the_study_schedules_one_lam_per_mode_and_one_pretraining_per_seed(tmp_p
     assert len(cells) == 4 * 2 * 2 and stages[:2] == ["collect", "cache"] and stages[-1] == "report"
     assert stages[2:6] == ["train-lam-unilarn", "label-unilarn", "train-lam-rgb", "label-rgb"]
     assert [n for n in stages if n.startswith("pretrain-")] == [
-        "pretrain-unilact-s0", "pretrain-rgb-s0", "pretrain-unilact-s1", "pretrain-rgb-s1"]  # fmt: skip
+        "pretrain-unilact-s0",
+        "pretrain-rgb-s0",
+        "pretrain-unilact-s1",
+        "pretrain-rgb-s1",
+    ]
     # each stage-2 run's latent-transfer diagnostic right after it
     assert [stages[stages.index(n) + 1] for n in stages if n.startswith("pretrain-")] == [
-        "transfer-unilact-s0", "transfer-rgb-s0", "transfer-unilact-s1", "transfer-rgb-s1"]  # fmt: skip
+        "transfer-unilact-s0",
+        "transfer-rgb-s0",
+        "transfer-unilact-s1",
+        "transfer-rgb-s1",
+    ]
     assert [n for n in stages if n.startswith("eval-")] == [f"eval-{c.name}" for c in cells]
     # each latent policy's oracle-plan diagnostic right after its fine-tuning; none for the no-latent ones
     after = {n: stages[stages.index(n) + 1] for n in stages if n.startswith("finetune-")}
@@ -180,8 +195,11 @@ def test_the_study_units_group_every_stage_but_the_report_after_what_it_needs(tm
     assert by["data"].stages == ["collect", "cache"] and by["lam-rgb"].needs == ["data"]
     assert by["pretrain-rgb-s1"].stages == ["pretrain-rgb-s1", "transfer-rgb-s1"]
     assert by["pretrain-rgb-s1"].needs == ["lam-rgb"]
-    assert by["cell-rgb-1demos-s1"].stages == ["finetune-rgb-1demos-s1", "oracle-plan-rgb-1demos-s1",
-                                                "eval-rgb-1demos-s1"]  # fmt: skip
+    assert by["cell-rgb-1demos-s1"].stages == [
+        "finetune-rgb-1demos-s1",
+        "oracle-plan-rgb-1demos-s1",
+        "eval-rgb-1demos-s1",
+    ]
     assert by["cell-rgb-1demos-s1"].needs == ["pretrain-rgb-s1"] and by["cell-none-alldemos-s0"].needs == ["data"]
 
 
@@ -190,12 +208,16 @@ def finish(results, cfg, cell: Cell, seen_rate=0.5, seed0=0, rng=None):
     folder = results / "cells" / cell.name
     folder.mkdir(parents=True, exist_ok=True)
     rng = rng or np.random.default_rng(zlib.crc32(cell.name.encode()))
-    r = result({t: list(rng.random(10) < seen_rate * (t == "reach-v3")) for t in ("reach-v3", "drawer-close-v3")},
-               {"reach-v3"}, seed0=seed0)  # fmt: skip
+    r = result(
+        {t: list(rng.random(10) < seen_rate * (t == "reach-v3")) for t in ("reach-v3", "drawer-close-v3")},
+        {"reach-v3"},
+        seed0=seed0,
+    )
     (folder / "eval.json").write_text(json.dumps(r))
     demos = {"reach-v3": 1 if cell.budget == 1 else 2}
-    (folder / "cell.json").write_text(json.dumps({"cell": cell.__dict__, "settings": cell_settings(cfg, cell),
-                                                  "demos_per_task": demos}))  # fmt: skip
+    (folder / "cell.json").write_text(
+        json.dumps({"cell": cell.__dict__, "settings": cell_settings(cfg, cell), "demos_per_task": demos})
+    )
 
 
 def test_cells_finished_in_the_results_folder_are_not_scheduled_again(tmp_path):
@@ -209,17 +231,22 @@ def test_cells_finished_in_the_results_folder_are_not_scheduled_again(tmp_path):
     assert not any(n.endswith("-s0") for n in stages)  # nor anything of seed 0
     assert stages[:4] == ["collect", "cache", "train-lam-unilarn", "label-unilarn"] and "pretrain-unilact-s1" in stages
     assert [n for n in stages if n.startswith("eval-")] == [
-        f"eval-{v}-{b}demos-s1" for b in (1, "all") for v in ("unilact", "none", "none-ft")]  # fmt: skip
+        f"eval-{v}-{b}demos-s1" for b in (1, "all") for v in ("unilact", "none", "none-ft")
+    ]
     for c in study_cells(cfg):
         finish(results, cfg, c)
     assert names(build_study(tmp_path / "s2", raw, results=results, progress=False)) == ["report"]
     # a finished cell of other settings is an error naming the key, never silently mixed in or overwritten
-    with pytest.raises(ConfigError, match=r"unilact-1demos-s0/cell.json: a finished cell with other settings "
-                                          r"\(config.finetune.steps: 20 there, 21 now"):  # fmt: skip
+    with pytest.raises(
+        ConfigError,
+        match=r"unilact-1demos-s0/cell.json: a finished cell with other settings "
+        r"\(config.finetune.steps: 20 there, 21 now",
+    ):
         build_study(tmp_path / "s3", load_config("smoke", ["finetune.steps=21"]), results=results, progress=False)
     more = names(build_study(tmp_path / "s4", load_config("smoke", ["study.seeds=3"]), results=results, progress=False))
     assert [n for n in more if n.startswith("eval-")] == [  # a third seed: only its cells
-        f"eval-{v}-{b}demos-s2" for b in (1, "all") for v in ("unilact", "rgb", "none", "none-ft")]  # fmt: skip
+        f"eval-{v}-{b}demos-s2" for b in (1, "all") for v in ("unilact", "rgb", "none", "none-ft")
+    ]
 
 
 def test_a_cell_recorded_before_a_key_existed_matches_at_that_keys_default(tmp_path):
@@ -253,20 +280,31 @@ def fake_stages(monkeypatch):
         out.mkdir(parents=True)
         (out / "config.yaml").write_text("finetune: {}\n")
         demos = {"reach-v3": cfg.finetune.demos_per_task or 2}
-        (out / "config.json").write_text(json.dumps({"demos_per_task": demos, "train_episodes": [0], "val_episodes": [1]}))
+        (out / "config.json").write_text(
+            json.dumps({"demos_per_task": demos, "train_episodes": [0], "val_episodes": [1]})
+        )
         calls.append(("finetune", out.parent.name, cfg.finetune.steps, init is not None))
 
     def fake_eval(run, out, cfg, progress, episodes=None):
         out.mkdir(parents=True)
         p = 0.8 if "unilact" in str(run) else 0.3
         solved = int(p * episodes) + bool(re.search(r"-s1(/|$)", str(run)))  # seen task: seeds one episode apart
-        r = result({"reach-v3": list(np.arange(episodes) < solved), "drawer-close-v3": list(rng.random(episodes) < p)},
-                   {"reach-v3"})  # fmt: skip
+        r = result(
+            {"reach-v3": list(np.arange(episodes) < solved), "drawer-close-v3": list(rng.random(episodes) < p)},
+            {"reach-v3"},
+        )
         (out / "eval.json").write_text(json.dumps({**r, "wall_s": 1.0}))
 
     def fake_transfer(run, results, name):
-        group = {"episodes": 1, "windows": 8, "generated": 0.5, "teacher_forced": 0.75, "majority": 0.25,
-                 "generated_exact": 0.125, "per_task": {}}  # fmt: skip
+        group = {
+            "episodes": 1,
+            "windows": 8,
+            "generated": 0.5,
+            "teacher_forced": 0.75,
+            "majority": 0.25,
+            "generated_exact": 0.125,
+            "per_task": {},
+        }
         (results / "transfer").mkdir(parents=True, exist_ok=True)
         (results / "transfer" / f"{name}.json").write_text(json.dumps({"seen": group, "unseen": None}))
         calls.append(("transfer", name))
@@ -299,8 +337,9 @@ def test_a_study_exports_each_cell_and_reports_partial_results_as_partial(tmp_pa
     cells = study_cells(cfg)
     assert sorted(p.name for p in (results / "cells").iterdir()) == sorted(c.name for c in cells)  # no .tmp left
     record = json.loads((results / "cells" / "none-1demos-s1" / "cell.json").read_text())
-    assert record["demos_per_task"] == {"reach-v3": 1} and record["settings"] == cell_settings(study_config(cfg),
-                                                                                              Cell("none", 1, 1))  # fmt: skip
+    assert record["demos_per_task"] == {"reach-v3": 1} and record["settings"] == cell_settings(
+        study_config(cfg), Cell("none", 1, 1)
+    )
     assert ("finetune", "none-1demos-s1", 40, False) in fake_stages  # none: pretrain + finetune steps, from scratch
     assert not list(results.glob("cells/*/*.safetensors")) and (results / "stages.json").is_file()
     times = json.loads((results / "stages.json").read_text())
@@ -311,7 +350,9 @@ def test_a_study_exports_each_cell_and_reports_partial_results_as_partial(tmp_pa
     assert s["complete"] and set(s["variants"]) == {"unilact", "rgb", "none", "none-ft"}
     row = s["variants"]["unilact"]["budgets"]["1"]["seeds"][0]
     assert set(row) >= {"seed", "seen", "unseen", "overall", "episodes_per_task"} and row["episodes_per_task"] == 20
-    c = next(c for c in s["comparisons"] if (c["a"], c["b"], c["budget"], c["split"]) == ("unilact", "rgb", "1", "seen"))
+    c = next(
+        c for c in s["comparisons"] if (c["a"], c["b"], c["budget"], c["split"]) == ("unilact", "rgb", "1", "seen")
+    )
     assert c["diff"] > 0 and c["ci95"][0] > 0 and c["differs"]  # 80% vs 30%: told apart
     assert c["df"] == pytest.approx(2.0) and not c["pooled"]  # Welch on the pair's own seeds: equal spreads, df 2
     assert c["mdd"] < 0.5 and c["seeds_for_10_points"] >= 2
@@ -327,26 +368,50 @@ def test_a_study_exports_each_cell_and_reports_partial_results_as_partial(tmp_pa
     assert set(s["seed_sigma"]["variants"]["unilact"]["1"]) == {"seeds", "sigma", "sigma_eval", "sigma_train"}
     assert "| UniLACT (UniLARN latents) | 1 | 0 | " in text and "## Unseen tasks: successes per policy" in text
     assert s["unseen_successes"]["none"]["all"]["1"]["drawer-close-v3"][1] == 20
-    assert "reach-v3" in s["seen_successes"]["none"]["all"]["1"] and "drawer-close-v3" not in s["seen_successes"]["none"]["all"]["1"]
+    assert (
+        "reach-v3" in s["seen_successes"]["none"]["all"]["1"]
+        and "drawer-close-v3" not in s["seen_successes"]["none"]["all"]["1"]
+    )
     assert "## Seen tasks: successes per policy" in text
-    row = re.search(r"\| UniLACT \(UniLARN latents\) \| 1 \| 2 of 2 \| (\S+) \[(\S+), (\S+)\] \| .+ \| (\S+) \(s0\), (\S+) \(s1\) \|", text)
+    row = re.search(
+        r"\| UniLACT \(UniLARN latents\) \| 1 \| 2 of 2 \| (\S+) \[(\S+), (\S+)\] \| .+ \| (\S+) \(s0\), (\S+) \(s1\) \|",
+        text,
+    )
     mean, lo, hi, s0, s1 = map(float, row.groups())  # the seeds' own seen means beside their mean, the interval cut
     assert s0 != s1 and mean == pytest.approx((s0 + s1) / 2, abs=0.051) and 0 <= lo <= mean <= hi <= 100
     assert "| UniLACT (UniLARN latents), seed 1 | seen tasks | 8 | 0.500 | 0.750 | 0.250 | 0.125 |" in text
     assert "| RGB-only latents (Moto-style), seed 0 | unseen tasks | 0 | – |" in text
     assert "| unilact-1demos-s0 | seen tasks | 8 | 0.1000 | 0.2000 | 0.3000 | 0.4000 |" in text  # the oracle plan
     assert "| rgb-alldemos-s1 | unseen tasks | 0 | – | – | – | – |" in text
-    assert ("oracle-plan", "unilact-1demos-s0") in fake_stages and not any(c[1:] == ("none-1demos-s0",) for c in fake_stages)
+    assert ("oracle-plan", "unilact-1demos-s0") in fake_stages and not any(
+        c[1:] == ("none-1demos-s0",) for c in fake_stages
+    )
     assert (tmp_path / "s" / "report.md").read_text() == text
     assert load_config(str(results / "config.yaml")).study == study_config(cfg).study  # the report's own preset
-    with pytest.raises(ConfigError, match="its finished cells were copied into"):  # its skipped evals would never reach it
+    with pytest.raises(
+        ConfigError, match="its finished cells were copied into"
+    ):  # its skipped evals would never reach it
         build_study(tmp_path / "s", cfg, results=tmp_path / "elsewhere", progress=False)
     # a later run of the study: two cells lost; the report from what is there says it is partial
     for name in ("rgb-alldemos-s1", "none-1demos-s0"):
         shutil.rmtree(results / "cells" / name)
-    assert main(["study", "--preset", "smoke", "study.episodes_per_task=20", "study.background_eval=false", "--out",
-                 str(tmp_path / "fresh"),
-                 "--results", str(results), "--report-only"]) == 0  # fmt: skip
+    assert (
+        main(
+            [
+                "study",
+                "--preset",
+                "smoke",
+                "study.episodes_per_task=20",
+                "study.background_eval=false",
+                "--out",
+                str(tmp_path / "fresh"),
+                "--results",
+                str(results),
+                "--report-only",
+            ]
+        )
+        == 0
+    )
     text = (results / "report.md").read_text()
     s = json.loads((results / "study.json").read_text())
     assert not s["complete"] and s["cells_finished"] == 14
@@ -355,34 +420,87 @@ def test_a_study_exports_each_cell_and_reports_partial_results_as_partial(tmp_pa
     assert "Partial results (14 of 16 cells), so provisional" in text
     assert "| RGB-only latents (Moto-style) | all (2) | 1 of 2 |" in text
     capsys.readouterr()
-    assert main(["study", "--preset", "smoke", "study.episodes_per_task=20", "study.background_eval=false", "--out",
-                 str(tmp_path / "fresh"),
-                 "--results", str(results), "--list"]) == 0  # fmt: skip
+    assert (
+        main(
+            [
+                "study",
+                "--preset",
+                "smoke",
+                "study.episodes_per_task=20",
+                "study.background_eval=false",
+                "--out",
+                str(tmp_path / "fresh"),
+                "--results",
+                str(results),
+                "--list",
+            ]
+        )
+        == 0
+    )
     listing = capsys.readouterr().out
     assert "16 cells, 14 finished" in listing and "eval-rgb-alldemos-s1" in listing and "eval-unilact" not in listing
 
 
 def test_the_cost_table_groups_each_kind_of_stage():
-    names = ["finetune-none-ft-10demos-s2", "eval-rgb-alldemos-s0", "pretrain-unilact-s1", "oracle-plan-rgb-10demos-s0",
-             "oracle-plan-unilact-alldemos-s1", "transfer-unilact-s1", "transfer-rgb-s0", "train-lam-unilarn"]
-    assert [stage_kind(n) for n in names] == ["finetune none-ft", "eval", "pretrain unilact", "oracle-plan",
-                                              "oracle-plan", "transfer", "transfer", "train-lam-unilarn"]  # fmt: skip
+    names = [
+        "finetune-none-ft-10demos-s2",
+        "eval-rgb-alldemos-s0",
+        "pretrain-unilact-s1",
+        "oracle-plan-rgb-10demos-s0",
+        "oracle-plan-unilact-alldemos-s1",
+        "transfer-unilact-s1",
+        "transfer-rgb-s0",
+        "train-lam-unilarn",
+    ]
+    assert [stage_kind(n) for n in names] == [
+        "finetune none-ft",
+        "eval",
+        "pretrain unilact",
+        "oracle-plan",
+        "oracle-plan",
+        "transfer",
+        "transfer",
+        "train-lam-unilarn",
+    ]
 
 
 def summary(rows: list[tuple[str, str, float, float, float]], complete=True, seeds=3) -> dict:
-    comps = [{"a": a, "b": b, "budget": "10", "split": sp, "diff": d, "ci95": [lo, hi], "differs": not lo <= 0 <= hi,
-              "seeds_a": seeds, "seeds_b": seeds} for a, b, d, lo, hi in rows for sp in ["seen"]]  # fmt: skip
+    comps = [
+        {
+            "a": a,
+            "b": b,
+            "budget": "10",
+            "split": sp,
+            "diff": d,
+            "ci95": [lo, hi],
+            "differs": not lo <= 0 <= hi,
+            "seeds_a": seeds,
+            "seeds_b": seeds,
+        }
+        for a, b, d, lo, hi in rows
+        for sp in ["seen"]
+    ]
     return {"comparisons": comps, "complete": complete, "cells_finished": 3, "cells_expected": 24}
 
 
 def test_the_verdict_claims_only_what_the_intervals_support():
     cfg = load_config("cpu")
-    none = verdict(cfg, summary([("unilact", "rgb", 0.05, -0.01, 0.11), ("unilact", "none", -0.02, -0.08, 0.04),
-                                 ("rgb", "none", 0.09, 0.02, 0.16)]))  # fmt: skip
+    none = verdict(
+        cfg,
+        summary(
+            [
+                ("unilact", "rgb", 0.05, -0.01, 0.11),
+                ("unilact", "none", -0.02, -0.08, 0.04),
+                ("rgb", "none", 0.09, 0.02, 0.16),
+            ]
+        ),
+    )
     assert "is not shown to differ from" in none and "above" not in none and "below" not in none
     assert "none of them resolved (an interval reaching ±10 points or a detectable difference" in none  # no MDD
     win = verdict(cfg, summary([("unilact", "rgb", 0.08, 0.02, 0.14), ("unilact", "none", 0.03, -0.03, 0.09)]))
-    assert "is above RGB-only latents (Moto-style) on seen tasks at 10 demos per task (+8.0 [+2.0, +14.0] points)" in win
+    assert (
+        "is above RGB-only latents (Moto-style) on seen tasks at 10 demos per task (+8.0 [+2.0, +14.0] points)" in win
+    )
     assert "is not shown to differ in its other 1 comparisons (intervals contain 0, not resolved" in win
     loss = verdict(cfg, summary([("unilact", "none", -0.1, -0.15, -0.05)], complete=False))
     assert loss.startswith("Partial results (3 of 24 cells)") and "below no latent pretraining" in loss
@@ -413,13 +531,20 @@ def test_each_budgets_sentence_says_what_is_not_measured_yet():
     from unilact.study import budget_verdicts
 
     cfg = load_config("cpu")  # budgets 10, all
-    s = {**summary([("unilact", "none", 0.1, 0.05, 0.15)], complete=False), "variants": {},
-         "protocol": {"training_demos_per_seen_task": 42}}
+    s = {
+        **summary([("unilact", "none", 0.1, 0.05, 0.15)], complete=False),
+        "variants": {},
+        "protocol": {"training_demos_per_seen_task": 42},
+    }
     ten, every = budget_verdicts(cfg, s)
-    assert ten == ("At 10 demos per seen task, UniLACT (UniLARN latents) against no latent pretraining (4,000 steps): "
-                   "better on seen tasks (+10.0 points [+5.0, +15.0]); unseen tasks not measured yet.")  # fmt: skip
-    assert every == ("At all (≈ 42) demos per seen task, UniLACT (UniLARN latents) against no latent pretraining "
-                     "(4,000 steps): not measured yet.")
+    assert ten == (
+        "At 10 demos per seen task, UniLACT (UniLARN latents) against no latent pretraining (4,000 steps): "
+        "better on seen tasks (+10.0 points [+5.0, +15.0]); unseen tasks not measured yet."
+    )
+    assert every == (
+        "At all (≈ 42) demos per seen task, UniLACT (UniLARN latents) against no latent pretraining "
+        "(4,000 steps): not measured yet."
+    )
 
 
 def test_the_verdict_names_a_difference_once_when_it_holds_against_every_other_variant():
@@ -428,11 +553,19 @@ def test_the_verdict_names_a_difference_once_when_it_holds_against_every_other_v
     unseen = summary([("unilact", "rgb", 0.1, 0.06, 0.14), ("unilact", "none", 0.2, 0.16, 0.24)])["comparisons"]
     rows += [{**r, "split": "unseen"} for r in unseen] + [{**r, "budget": "all", "diff": 0.1} for r in rows]
     text = verdict(cfg, {**summary([]), "comparisons": rows})
-    assert "above each of the other 3 variants on seen tasks at 10 demos per task (+6.7 [+2.7, +11.3] points against each)" in text
+    assert (
+        "above each of the other 3 variants on seen tasks at 10 demos per task (+6.7 [+2.7, +11.3] points against each)"
+        in text
+    )
     assert text.count("+6.7") == 1  # not once per other variant
-    assert "(+6.7 [+2.7, +11.3] points against each) and at all demos per task (+10.0 [+2.7, +11.3] points against each)" in text
-    assert ("on unseen tasks at 10 demos per task (+10.0 [+6.0, +14.0] points against RGB-only latents (Moto-style); "
-            "+20.0 [+16.0, +24.0] points against no latent pretraining (4,000 steps))") in text  # fmt: skip
+    assert (
+        "(+6.7 [+2.7, +11.3] points against each) and at all demos per task (+10.0 [+2.7, +11.3] points against each)"
+        in text
+    )
+    assert (
+        "on unseen tasks at 10 demos per task (+10.0 [+6.0, +14.0] points against RGB-only latents (Moto-style); "
+        "+20.0 [+16.0, +24.0] points against no latent pretraining (4,000 steps))"
+    ) in text
 
 
 def test_study_list_on_the_command_line(tmp_path, capsys):
@@ -481,7 +614,12 @@ def test_the_clock_time_counts_overlapping_stages_once_and_not_the_gaps_between_
         return {"seconds": end - start, "finished": end}
 
     # a training 0-10 with an evaluation 5-20 beside it, then a later run 100-130; an old record
-    times = {"finetune-a": t(0, 10), "eval-a": t(5, 20), "finetune-b": t(100, 130), "old": {"seconds": 7, "finished": None}}
+    times = {
+        "finetune-a": t(0, 10),
+        "eval-a": t(5, 20),
+        "finetune-b": t(100, 130),
+        "old": {"seconds": 7, "finished": None},
+    }
     assert busy_wall_seconds(times) == 20 + 30
     assert busy_wall_seconds({"old": {"seconds": 7, "finished": None}}) is None
 
@@ -492,17 +630,26 @@ def test_list_notes_say_which_lane_runs_a_stage_its_step_and_time_left(tmp_path)
 
     p = build_study(tmp_path, load_config("smoke"), progress=False)
     stage, now = "finetune-none-alldemos-s0", 1_000_000.0
-    tmp_path.joinpath("pipeline-lane1.json").write_text(json.dumps({"stages": {stage: {"state": "running", "started": now - 3600}}}))
+    tmp_path.joinpath("pipeline-lane1.json").write_text(
+        json.dumps({"stages": {stage: {"state": "running", "started": now - 3600}}})
+    )
     # lane 0 ran it first, was stopped, and lane 1 resumed it: the later start is the live one
-    tmp_path.joinpath("pipeline.json").write_text(json.dumps({"stages": {stage: {"state": "running", "started": now - 9000}}}))
+    tmp_path.joinpath("pipeline.json").write_text(
+        json.dumps({"stages": {stage: {"state": "running", "started": now - 9000}}})
+    )
     run = tmp_path / "runs" / "none-alldemos-s0" / "finetune"
     run.mkdir(parents=True)
     run.joinpath("config.yaml").write_text("finetune:\n  steps: 1000\n  batch_size: 8\n  grad_accum: 1\n")
-    rows = [{"step": 50, "train/samples_per_s": 3.0}, {"step": 50, "eval/l1": 0.1}, {"step": 100, "train/samples_per_s": 4.0}]
+    rows = [
+        {"step": 50, "train/samples_per_s": 3.0},
+        {"step": 50, "eval/l1": 0.1},
+        {"step": 100, "train/samples_per_s": 4.0},
+    ]
     run.joinpath("metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
     claim = try_claim(tmp_path / ".locks" / "cell-none-alldemos-s0.lock")  # the lane holds its unit
-    assert running_notes(p, now) == {stage: "running in lane 1 for 1.0 h (60 min); step 100 of 1,000, about "
-                                            "30.0 min left at 0.50 steps/s"}  # fmt: skip
+    assert running_notes(p, now) == {
+        stage: "running in lane 1 for 1.0 h (60 min); step 100 of 1,000, about 30.0 min left at 0.50 steps/s"
+    }
     claim.close()  # the lane has gone
     assert running_notes(p, now) == {stage: "started earlier, not running now (resumes from its checkpoints)"}
 
@@ -512,22 +659,44 @@ def test_the_cost_table_names_the_cpu_and_splits_stages_run_on_different_ones():
 
     cfg = load_config("cpu_long")
     seconds = {"finetune-none-alldemos-s0": 3600.0, "finetune-none-alldemos-s1": 1800.0, "eval-none-alldemos-s0": 600.0}
-    base = {"stage_seconds": seconds, "busy_wall_seconds": None, "complete": False,
-            "missing": [{"variant": "none"}, {"variant": "none"}]}  # fmt: skip
+    base = {
+        "stage_seconds": seconds,
+        "busy_wall_seconds": None,
+        "complete": False,
+        "missing": [{"variant": "none"}, {"variant": "none"}],
+    }
     one = "\n".join(_cost_lines(cfg, {**base, "stage_cpus": dict.fromkeys(seconds, "Zen 5")}))
     assert "Wall time of the stages on Zen 5: **1.7 h (100 min)**" in one
     assert "| finetune none | 2 | 45.0 | 90.0 |" in one  # one row per kind
     assert "missing cells need about 55.0 min more of fine-tuning and evaluation, on 2 lanes" in one  # (2·45+2·10)/2
-    two = "\n".join(_cost_lines(cfg, {**base, "stage_cpus": {**dict.fromkeys(seconds, "Zen 5"),
-                                                              "finetune-none-alldemos-s0": "Zen 1"}}))  # fmt: skip
-    unknown = "\n".join(_cost_lines(cfg, {**base, "stage_cpus": dict.fromkeys(seconds, "Zen 5"),
-                                          "missing": [{"variant": "none"}, {"variant": "rgb"}]}))  # fmt: skip
-    assert ("the 1 missing cells need about 27.5 min more of fine-tuning and evaluation, on 2 lanes, besides the 1 "
-            "cells of rgb, whose fine-tuning has no uninterrupted run timed yet") in unknown  # not counted as 0
+    two = "\n".join(
+        _cost_lines(
+            cfg, {**base, "stage_cpus": {**dict.fromkeys(seconds, "Zen 5"), "finetune-none-alldemos-s0": "Zen 1"}}
+        )
+    )
+    unknown = "\n".join(
+        _cost_lines(
+            cfg,
+            {
+                **base,
+                "stage_cpus": dict.fromkeys(seconds, "Zen 5"),
+                "missing": [{"variant": "none"}, {"variant": "rgb"}],
+            },
+        )
+    )
+    assert (
+        "the 1 missing cells need about 27.5 min more of fine-tuning and evaluation, on 2 lanes, besides the 1 "
+        "cells of rgb, whose fine-tuning has no uninterrupted run timed yet"
+    ) in unknown  # not counted as 0
     assert "on the CPUs named in the table" in two and "| finetune none (Zen 1) | 1 | 60.0 | 60.0 |" in two
-    assert "| finetune none (Zen 5) | 1 | 30.0 | 30.0 |" in two and "missing cells need" not in two  # no mean across CPUs
-    resumed = "\n".join(_cost_lines(cfg, {**base, "stage_cpus": dict.fromkeys(seconds, "Zen 5"),
-                                           "stage_resumed": ["finetune-none-alldemos-s1"]}))  # fmt: skip
+    assert (
+        "| finetune none (Zen 5) | 1 | 30.0 | 30.0 |" in two and "missing cells need" not in two
+    )  # no mean across CPUs
+    resumed = "\n".join(
+        _cost_lines(
+            cfg, {**base, "stage_cpus": dict.fromkeys(seconds, "Zen 5"), "stage_resumed": ["finetune-none-alldemos-s1"]}
+        )
+    )
     assert "| finetune none | 1 (+1 resumed) | 60.0 | 90.0 |" in resumed  # the mean is the uninterrupted run's
     assert "1 stage was stopped and resumed" in resumed
     assert "missing cells need about 1.2 h (70 min) more" in resumed  # (2·60+2·10)/2

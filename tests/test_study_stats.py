@@ -76,7 +76,9 @@ def test_one_seed_a_side_falls_back_to_the_episodes_and_says_so():
     assert "training-seed variance not included" in d["covers"] and d["diff"] == pytest.approx(0.2) and d["differs"]
     two = seed_difference(a, [*b, policy({"reach-v3": 22, "push-v3": 18})], seen=True)
     assert two["method"] == "t" and two["df"] == 1 and two["pooled"]  # one seed against two: the variance of the two
-    wide = seed_difference(a, [policy({"reach-v3": 0, "push-v3": 0}), policy({"reach-v3": 50, "push-v3": 50})], seen=True)
+    wide = seed_difference(
+        a, [policy({"reach-v3": 0, "push-v3": 0}), policy({"reach-v3": 50, "push-v3": 50})], seen=True
+    )
     assert (wide["lo"], wide["hi"]) == (-1.0, 1.0) and not wide["differs"]  # t(0.975, 1) = 12.7: cut to the range
 
 
@@ -131,8 +133,11 @@ def unequal_results(rng, reps: int, seeds: int, sigmas: tuple[float, ...], episo
     """`reps` studies of variants with the same true seen mean (50%) and per-seed spread `sigmas` (std of
     a seed's mean): each seed solves the first k of each task's layouts, k from N(50%, σ), so the seeds'
     means are 0.5 + N(0, σ²) to 1/episodes."""
-    k = np.clip(np.rint(episodes * (0.5 + rng.normal(0, 1, (reps, len(sigmas), seeds)) * np.asarray(sigmas)[:, None])),
-                0, episodes).astype(int)  # fmt: skip
+    k = np.clip(
+        np.rint(episodes * (0.5 + rng.normal(0, 1, (reps, len(sigmas), seeds)) * np.asarray(sigmas)[:, None])),
+        0,
+        episodes,
+    ).astype(int)
     return [[[policy({"reach-v3": int(x), "push-v3": int(x)}, n=episodes) for x in v] for v in study] for study in k]
 
 
@@ -141,8 +146,10 @@ def test_intervals_cover_when_one_variant_spreads_more_than_the_others():
     94% of the time for the spread-out pair (experiments/study-intervals), where the pooled interval
     of the three (df 3) did in about 80%, and 98% for the steady pair, where pooled was over 99%."""
     studies = unequal_results(np.random.default_rng(7), reps=300, seeds=2, sigmas=(0.10, 0.01, 0.01))
-    covered = {pair: np.mean([not seed_difference(f[pair[0]], f[pair[1]], seen=True, family=f)["differs"]
-                              for f in studies]) for pair in ((0, 1), (1, 2))}  # fmt: skip
+    covered = {
+        pair: np.mean([not seed_difference(f[pair[0]], f[pair[1]], seen=True, family=f)["differs"] for f in studies])
+        for pair in ((0, 1), (1, 2))
+    }
     assert 0.91 <= covered[(0, 1)] <= 0.98, covered
     assert 0.92 <= covered[(1, 2)] <= 0.99, covered
 
@@ -161,23 +168,37 @@ def test_a_variant_at_a_floor_adds_nothing_to_the_pooled_variance():
 # ---------------------------------------------------------------- under a known null
 
 
-def null_results(rng, reps: int, seeds: int, tasks: int = 7, episodes: int = 50, skill_sd: float = 0.5,
-                 variants: int = 2):  # fmt: skip
+def null_results(
+    rng, reps: int, seeds: int, tasks: int = 7, episodes: int = 50, skill_sd: float = 0.5, variants: int = 2
+):
     """`reps` studies of `variants` variants that are the same policy class: per task a base rate,
     per layout a difficulty every policy shares (the same layout seeds), per policy seed a skill on
     the logit scale. -> (per study, per variant, the seeds' eval.json-like results), the seeds' spread."""
     base = np.linspace(-0.5, 2.5, tasks)[:, None]
     layout = rng.normal(0.0, 1.0, (reps, 1, 1, tasks, episodes))
     skill = rng.normal(0.0, skill_sd, (reps, variants, seeds, 1, 1))
-    success = rng.random(layout.shape[:1] + skill.shape[1:3] + layout.shape[3:]) < 1 / (1 + np.exp(-(base + layout + skill)))
+    success = rng.random(layout.shape[:1] + skill.shape[1:3] + layout.shape[3:]) < 1 / (
+        1 + np.exp(-(base + layout + skill))
+    )
     spread = float(np.sqrt(success.mean((-1, -2)).var(-1, ddof=1).mean()))  # std over seeds of a split mean
     names = [f"task-{k}" for k in range(tasks)]
     layouts = [list(range(1000 * k, 1000 * k + episodes)) for k in range(tasks)]
 
     def as_results(per_seed):  # (seeds, tasks, episodes) -> one result per seed
-        return [{"tasks": {t: {"seen": True, "rate": float(o.mean()), "episodes": episodes,
-                               "per_episode": [{"seed": s, "success": v} for s, v in zip(layouts[k], o.tolist(), strict=True)]}
-                           for k, (t, o) in enumerate(zip(names, seed, strict=True))}} for seed in per_seed]  # fmt: skip
+        return [
+            {
+                "tasks": {
+                    t: {
+                        "seen": True,
+                        "rate": float(o.mean()),
+                        "episodes": episodes,
+                        "per_episode": [{"seed": s, "success": v} for s, v in zip(layouts[k], o.tolist(), strict=True)],
+                    }
+                    for k, (t, o) in enumerate(zip(names, seed, strict=True))
+                }
+            }
+            for seed in per_seed
+        ]
 
     return [[as_results(study[v]) for v in range(variants)] for study in success], spread
 
@@ -200,8 +221,11 @@ def test_false_positive_rate_in_a_family_is_at_most_nominal(seeds):
     pair calls a difference in at most about 5% of studies."""
     studies, spread = null_results(np.random.default_rng(10 + seeds), reps=200, seeds=seeds, variants=4)
     assert 0.06 < spread < 0.10
-    calls = [seed_difference(f[a], f[b], seen=True, family=f)["differs"] for f in studies
-             for a, b in ((0, 1), (0, 2), (0, 3), (1, 2), (1, 3), (2, 3))]  # fmt: skip
+    calls = [
+        seed_difference(f[a], f[b], seen=True, family=f)["differs"]
+        for f in studies
+        for a, b in ((0, 1), (0, 2), (0, 3), (1, 2), (1, 3), (2, 3))
+    ]
     assert 0.005 <= np.mean(calls) <= 0.08, np.mean(calls)
 
 
@@ -239,7 +263,9 @@ def test_the_detectable_difference_is_at_the_intervals_own_df_and_se():
     a = [policy({"reach-v3": k, "push-v3": k}) for k in (20, 24)]
     b = [policy({"reach-v3": k, "push-v3": k}) for k in (30, 34)]
     d = seed_difference(a, b, seen=True, family=[a, b, [policy({"reach-v3": 0, "push-v3": 50})] * 2])
-    assert d["df"] == pytest.approx(2.0) and d["sigma_a"] == pytest.approx(d["sigma_b"]) == pytest.approx(0.08 / math.sqrt(2))
+    assert d["df"] == pytest.approx(2.0) and d["sigma_a"] == pytest.approx(d["sigma_b"]) == pytest.approx(
+        0.08 / math.sqrt(2)
+    )
     assert d["mdd"] == pytest.approx(detectable_difference(d["sigma_a"], 2), rel=1e-6)
     assert d["mdd"] == pytest.approx(5.6535 * d["se"], rel=1e-4)  # δ at df 2
     assert seeds_needed(d["sigma_a"], 0.10, sigma_b=d["sigma_b"]) == seeds_needed(d["sigma_a"], 0.10)

@@ -44,8 +44,15 @@ from unilact.train.stage3 import arm_stats
 class PlainBC(nn.Module):
     """(B, 3, S, S) uint8 + task ids -> (B, k, A) actions (L1 on all dims, gripper included)."""
 
-    def __init__(self, tasks: list[str], chunk: int, action_dim: int, keypoints: int = 32, hidden: int = 512,
-                 channels: tuple[int, ...] = (32, 64, 64, 128)):  # fmt: skip
+    def __init__(
+        self,
+        tasks: list[str],
+        chunk: int,
+        action_dim: int,
+        keypoints: int = 32,
+        hidden: int = 512,
+        channels: tuple[int, ...] = (32, 64, 64, 128),
+    ):
         super().__init__()
         self.tasks, self.chunk, self.action_dim = list(tasks), chunk, action_dim
         layers, c_in = [], 3
@@ -55,8 +62,13 @@ class PlainBC(nn.Module):
         self.stem = nn.Sequential(*layers, nn.Conv2d(c_in, keypoints, 1))
         self.softmax = SpatialSoftmax()
         self.task = nn.Embedding(len(tasks), 32)
-        self.mlp = nn.Sequential(nn.Linear(2 * keypoints + 32, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU(),
-                                 nn.Linear(hidden, chunk * action_dim))  # fmt: skip
+        self.mlp = nn.Sequential(
+            nn.Linear(2 * keypoints + 32, hidden),
+            nn.ReLU(),
+            nn.Linear(hidden, hidden),
+            nn.ReLU(),
+            nn.Linear(hidden, chunk * action_dim),
+        )
 
     def forward(self, rgb: torch.Tensor, task_ids: torch.Tensor) -> torch.Tensor:
         xy = self.softmax(self.stem(rgb.float() / 127.5 - 1.0)).flatten(1)  # (B, 2K)
@@ -195,12 +207,23 @@ def main() -> None:
         eval_dir = f"eval-{args.episodes}ep" + (f"-g{args.gripper_threshold:g}" if args.loss == "l1" else "")
     collect = json.loads((Path(dataset) / "meta" / "unilact.json").read_text())["collect"]
     policy = BCPolicy(model, task_of, cache.resolution, args.gripper_threshold)
-    result = evaluate(policy, tasks, out / eval_dir, episodes=args.episodes,
-                      seen_tasks=tasks, max_steps=250, num_envs=5, camera=collect["camera"],
-                      resolution=collect["resolution"], progress=False)  # fmt: skip
+    result = evaluate(
+        policy,
+        tasks,
+        out / eval_dir,
+        episodes=args.episodes,
+        seen_tasks=tasks,
+        max_steps=250,
+        num_envs=5,
+        camera=collect["camera"],
+        resolution=collect["resolution"],
+        progress=False,
+    )
     if not args.evaluate_only:
-        write_json_atomic(out / "bc.json", {"args": vars(args), "train_s": time.time() - start,
-                                            "params": sum(p.numel() for p in model.parameters())})  # fmt: skip
+        write_json_atomic(
+            out / "bc.json",
+            {"args": vars(args), "train_s": time.time() - start, "params": sum(p.numel() for p in model.parameters())},
+        )
     print({t: r["successes"] for t, r in result["tasks"].items()}, "seen", result["seen"])
 
 

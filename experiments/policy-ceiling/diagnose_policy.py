@@ -89,8 +89,10 @@ def layouts(args) -> dict:
     counters, out = Counters(), {}
     for task in seen:
         train = [i for i in meta["train_episodes"] if cache.episodes[i]["task_name"] == task]
-        seeds = {"train": [int(seeds_of[i]) for i in train[: args.episodes]],
-                 "eval": [eval_seed(0, task, i) for i in range(args.episodes)]}  # fmt: skip
+        seeds = {
+            "train": [int(seeds_of[i]) for i in train[: args.episodes]],
+            "eval": [eval_seed(0, task, i) for i in range(args.episodes)],
+        }
         env_list = [TaskEnv(task, collect["camera"], collect["resolution"]) for _ in range(args.num_envs)]
         row = {}
         for split, ss in seeds.items():
@@ -184,8 +186,9 @@ def probe(args) -> dict:
                     fn(ftr[kind]), ytr[:, cols], fn(fte[kind]), yte[:, cols], args.ridge
                 )
                 for axis, c in zip("xyz", range(cols.start, cols.stop), strict=True):  # each coordinate alone
-                    out[f"{label}/{target}.{axis}"] = ridge_r2(fn(ftr[kind]), ytr[:, c : c + 1], fn(fte[kind]),
-                                                               yte[:, c : c + 1], args.ridge)  # fmt: skip
+                    out[f"{label}/{target}.{axis}"] = ridge_r2(
+                        fn(ftr[kind]), ytr[:, c : c + 1], fn(fte[kind]), yte[:, c : c + 1], args.ridge
+                    )
     for k, v in out.items():
         print(f"R^2 {k:20s} {v:6.3f}")
     return out
@@ -233,9 +236,15 @@ def one_view_ceiling(env: TaskEnv, eye: np.ndarray, size: int = 64, bin_px: floa
     guess = mean[cell[test][ok]] / count[cell[test][ok], None]
     err = np.linalg.norm(guess - goals[test][ok], axis=1)
     centre = np.linalg.norm(goals - (lo + hi) / 2, axis=1)
-    return {"size": size, "bin_px": bin_px, "goal_low": lo.tolist(), "goal_high": hi.tolist(),
-            "success": float(np.mean(err < 0.05)), "median_error": float(np.median(err)),
-            "box_centre_success": float(np.mean(centre < 0.05))}  # fmt: skip
+    return {
+        "size": size,
+        "bin_px": bin_px,
+        "goal_low": lo.tolist(),
+        "goal_high": hi.tolist(),
+        "success": float(np.mean(err < 0.05)),
+        "median_error": float(np.median(err)),
+        "box_centre_success": float(np.mean(centre < 0.05)),
+    }
 
 
 def split_error(err: np.ndarray, goal: np.ndarray, eye: np.ndarray) -> dict[str, float]:
@@ -261,8 +270,10 @@ def _first_frame_probe(model, env: TaskEnv, size: int, layouts: int = 600) -> di
         goals.append(state[GOAL])
     feats = _tokens(model, np.stack(frames))["tokens"].numpy().reshape(layouts, -1)
     goals, fit = np.stack(goals), layouts * 3 // 4
-    return {ax: ridge_r2(feats[:fit], goals[:fit, k : k + 1], feats[fit:], goals[fit:, k : k + 1])
-            for k, ax in enumerate("xyz")}  # fmt: skip
+    return {
+        ax: ridge_r2(feats[:fit], goals[:fit, k : k + 1], feats[fit:], goals[fit:, k : k + 1])
+        for k, ax in enumerate("xyz")
+    }
 
 
 def _demo_actions(policy, meta, cache) -> dict:
@@ -277,11 +288,15 @@ def _demo_actions(policy, meta, cache) -> dict:
         expert = np.asarray(cache.actions[rows])[:, :3]
         pred = _first_actions(policy, cache, rows, eps[0]["instruction"])
         out[split.split("_")[0]] = {
-            ax: {"expert_frame0": float(np.abs(expert[first, k]).mean()), "policy_frame0": float(np.abs(pred[first, k]).mean()),
-                 "expert_all": float(np.abs(expert[:, k]).mean()), "policy_all": float(np.abs(pred[:, k]).mean()),
-                 "corr_all": float(np.corrcoef(expert[:, k], pred[:, k])[0, 1])}
+            ax: {
+                "expert_frame0": float(np.abs(expert[first, k]).mean()),
+                "policy_frame0": float(np.abs(pred[first, k]).mean()),
+                "expert_all": float(np.abs(expert[:, k]).mean()),
+                "policy_all": float(np.abs(pred[:, k]).mean()),
+                "corr_all": float(np.corrcoef(expert[:, k], pred[:, k])[0, 1]),
+            }
             for k, ax in enumerate("xyz")
-        }  # fmt: skip
+        }
     return out
 
 
@@ -292,8 +307,10 @@ def miss_summary(rows: list[dict]) -> tuple[dict | None, dict | None]:
     if not fail:
         return None, None
     parts = ("min_dist", "along", "right", "up")
-    return ({k: float(np.median([abs(r[k]) for r in fail])) for k in parts},
-            {k: float(np.mean([r[k] for r in fail])) for k in parts[1:]})  # fmt: skip
+    return (
+        {k: float(np.median([abs(r[k]) for r in fail])) for k in parts},
+        {k: float(np.mean([r[k] for r in fail])) for k in parts[1:]},
+    )
 
 
 def reach(args) -> dict:
@@ -315,34 +332,63 @@ def reach(args) -> dict:
             tcp, goal = (np.stack(a) for a in zip(*env.trace, strict=True))  # (T, 3) each
             err = tcp - goal
             t = int(np.linalg.norm(err, axis=1).argmin())  # the closest approach
-            rows.append({"episode": ep.index, "success": ep.success, "goal": goal[t].tolist(), "start": tcp[0].tolist(),
-                         "start_dist": float(np.linalg.norm(err[0])), "min_dist": float(np.linalg.norm(err[t])),
-                         "final_dist": float(np.linalg.norm(err[-1])), "err_xyz": err[t].tolist(),
-                         **split_error(err[t], goal[t], eye)})  # fmt: skip
+            rows.append(
+                {
+                    "episode": ep.index,
+                    "success": ep.success,
+                    "goal": goal[t].tolist(),
+                    "start": tcp[0].tolist(),
+                    "start_dist": float(np.linalg.norm(err[0])),
+                    "min_dist": float(np.linalg.norm(err[t])),
+                    "final_dist": float(np.linalg.norm(err[-1])),
+                    "err_xyz": err[t].tolist(),
+                    **split_error(err[t], goal[t], eye),
+                }
+            )
     for env in envs:
         env.close()
     goals = np.array([r["goal"] for r in rows])
     hands = goals + np.array([r["err_xyz"] for r in rows])
     fail_abs, fail_mean = miss_summary(rows)
-    summary = {"success": sum(r["success"] for r in rows), "episodes": len(rows),
-               "within_10cm": sum(r["min_dist"] < 0.10 for r in rows), "camera_pos": eye.tolist(),
-               "hand_follows_goal": {ax: float(np.polyfit(goals[:, k], hands[:, k], 1)[0]) for k, ax in enumerate("xyz")},
-               "failures_median_abs": fail_abs, "failures_mean": fail_mean,
-               "one_view_ceiling": ceiling_1v, "first_frame_probe_r2": probe0, "demo_actions": demo}  # fmt: skip
+    summary = {
+        "success": sum(r["success"] for r in rows),
+        "episodes": len(rows),
+        "within_10cm": sum(r["min_dist"] < 0.10 for r in rows),
+        "camera_pos": eye.tolist(),
+        "hand_follows_goal": {ax: float(np.polyfit(goals[:, k], hands[:, k], 1)[0]) for k, ax in enumerate("xyz")},
+        "failures_median_abs": fail_abs,
+        "failures_mean": fail_mean,
+        "one_view_ceiling": ceiling_1v,
+        "first_frame_probe_r2": probe0,
+        "demo_actions": demo,
+    }
     m, b, f = summary["failures_median_abs"], summary["failures_mean"], summary["hand_follows_goal"]
-    misses = (f"Failures' median |error| {m['min_dist']:.3f} m: along the camera ray {m['along']:.3f}, across it "
-              f"right {m['right']:.3f}, up {m['up']:.3f} (mean signed {b['along']:+.3f}, {b['right']:+.3f}, "
-              f"{b['up']:+.3f})") if m else "No failures."  # fmt: skip
-    print(f"reach: {summary['success']}/{len(rows)} within 5 cm, {summary['within_10cm']} within 10 cm at the closest "
-          f"approach; there the hand follows the goal by x {f['x']:.2f}, y {f['y']:.2f}, z {f['z']:.2f} (slope; 1 = "
-          f"exactly). {misses}")  # fmt: skip
-    print(f"one view's ceiling (the mean goal of each image position at {size} px, to 1/4 or 1 px): "
-          f"{ceiling_1v['0.25px']['success']:.0%}, {ceiling_1v['1.0px']['success']:.0%}; frame-0 tokens -> goal R² "
-          + ", ".join(f"{ax} {v:.2f}" for ax, v in probe0.items()))  # fmt: skip
+    misses = (
+        (
+            f"Failures' median |error| {m['min_dist']:.3f} m: along the camera ray {m['along']:.3f}, across it "
+            f"right {m['right']:.3f}, up {m['up']:.3f} (mean signed {b['along']:+.3f}, {b['right']:+.3f}, "
+            f"{b['up']:+.3f})"
+        )
+        if m
+        else "No failures."
+    )
+    print(
+        f"reach: {summary['success']}/{len(rows)} within 5 cm, {summary['within_10cm']} within 10 cm at the closest "
+        f"approach; there the hand follows the goal by x {f['x']:.2f}, y {f['y']:.2f}, z {f['z']:.2f} (slope; 1 = "
+        f"exactly). {misses}"
+    )
+    print(
+        f"one view's ceiling (the mean goal of each image position at {size} px, to 1/4 or 1 px): "
+        f"{ceiling_1v['0.25px']['success']:.0%}, {ceiling_1v['1.0px']['success']:.0%}; frame-0 tokens -> goal R² "
+        + ", ".join(f"{ax} {v:.2f}" for ax, v in probe0.items())
+    )
     for split, axes in demo.items():
-        print(f"{split} demos, mean |first action| expert / policy at frame 0: "
-              + ", ".join(f"{ax} {v['expert_frame0']:.2f} / {v['policy_frame0']:.2f}" for ax, v in axes.items())
-              + "; every frame: " + ", ".join(f"{ax} {v['expert_all']:.2f} / {v['policy_all']:.2f}" for ax, v in axes.items()))  # fmt: skip
+        print(
+            f"{split} demos, mean |first action| expert / policy at frame 0: "
+            + ", ".join(f"{ax} {v['expert_frame0']:.2f} / {v['policy_frame0']:.2f}" for ax, v in axes.items())
+            + "; every frame: "
+            + ", ".join(f"{ax} {v['expert_all']:.2f} / {v['policy_all']:.2f}" for ax, v in axes.items())
+        )
     return {"summary": summary, "episodes": rows}
 
 

@@ -50,8 +50,14 @@ def bc_actor(run: Path):
     cache = FrameCache(base.with_name(f"{base.name}-bc{args['resolution']}"))
     train, val = split_episodes(cache, DataConfig().holdout, seed=DataConfig().split_seed, roles=("demo",))
     train, val = ([i for i in eps if cache.episodes[i]["task_name"] == TASK] for eps in (train, val))
-    model = PlainBC([TASK], 5, cache.actions.shape[1], keypoints=args["keypoints"], hidden=args["hidden"],
-                    channels=tuple(int(c) for c in args["channels"].split(",")))  # fmt: skip
+    model = PlainBC(
+        [TASK],
+        5,
+        cache.actions.shape[1],
+        keypoints=args["keypoints"],
+        hidden=args["hidden"],
+        channels=tuple(int(c) for c in args["channels"].split(",")),
+    )
     model.load_state_dict(torch.load(run / "model.pt"))
     mean, std = (torch.from_numpy(x) for x in arm_stats(cache, train, gripper_dim=-1))
 

@@ -52,8 +52,13 @@ class BCHead(nn.Module):
         self.enc, self.cfg, self.latent = core.image, core.cfg, None
         self.chunk, self.action_dim, self.gripper_dim = core.chunk, core.action_dim, core.gripper_dim
         k = self.enc.to_maps.out_channels
-        self.mlp = nn.Sequential(nn.Linear(2 * k, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU(),
-                                 nn.Linear(hidden, self.chunk * self.action_dim))  # fmt: skip
+        self.mlp = nn.Sequential(
+            nn.Linear(2 * k, hidden),
+            nn.ReLU(),
+            nn.Linear(hidden, hidden),
+            nn.ReLU(),
+            nn.Linear(hidden, self.chunk * self.action_dim),
+        )
         self.register_buffer("arm_mean", core.arm_mean.clone())
         self.register_buffer("arm_std", core.arm_std.clone())
 
@@ -115,8 +120,15 @@ def main() -> None:
         model = BCHead(model)
     data = PolicyWindows(cache, model.chunk, ("demo",), train_eps, shift=args.shift, seed=args.seed)
     model.train()
-    fit(model, data, lambda batch: action_loss(model, model(batch["rgb"], batch["instruction"], None, None, True), batch)[0],
-        args.steps, args.batch_size, args.lr, args.seed)  # fmt: skip
+    fit(
+        model,
+        data,
+        lambda batch: action_loss(model, model(batch["rgb"], batch["instruction"], None, None, True), batch)[0],
+        args.steps,
+        args.batch_size,
+        args.lr,
+        args.seed,
+    )
     model.eval()
 
     def act(b: dict) -> torch.Tensor:
@@ -130,9 +142,18 @@ def main() -> None:
     print(f"train arm L1 {train_l1:.4f} held-out {val_l1:.4f}", flush=True)
     tasks = sorted({cache.episodes[i]["task_name"] for i in train_eps})
     collect = json.loads((Path(meta["dataset"]) / "meta" / "unilact.json").read_text())["collect"]
-    result = evaluate(Policy(model, {"resolution": cache.resolution}), tasks, out / "eval", episodes=50,
-                      seen_tasks=tasks, max_steps=250, num_envs=5, camera=collect["camera"],
-                      resolution=collect["resolution"], progress=False)  # fmt: skip
+    result = evaluate(
+        Policy(model, {"resolution": cache.resolution}),
+        tasks,
+        out / "eval",
+        episodes=50,
+        seen_tasks=tasks,
+        max_steps=250,
+        num_envs=5,
+        camera=collect["camera"],
+        resolution=collect["resolution"],
+        progress=False,
+    )
     print({t: r["successes"] for t, r in result["tasks"].items()})
 
 

@@ -48,10 +48,21 @@ def main() -> None:
     args = p.parse_args()
     cache = FrameCache(args.cache)
     size = cache.resolution
-    config = ViTMAEConfig(image_size=size, patch_size=8, num_channels=3, hidden_size=args.width,
-                          num_hidden_layers=args.depth, num_attention_heads=4, intermediate_size=4 * args.width,
-                          decoder_hidden_size=64, decoder_num_hidden_layers=1, decoder_num_attention_heads=4,
-                          decoder_intermediate_size=256, mask_ratio=0.75, norm_pix_loss=True)  # fmt: skip
+    config = ViTMAEConfig(
+        image_size=size,
+        patch_size=8,
+        num_channels=3,
+        hidden_size=args.width,
+        num_hidden_layers=args.depth,
+        num_attention_heads=4,
+        intermediate_size=4 * args.width,
+        decoder_hidden_size=64,
+        decoder_num_hidden_layers=1,
+        decoder_num_attention_heads=4,
+        decoder_intermediate_size=256,
+        mask_ratio=0.75,
+        norm_pix_loss=True,
+    )
     torch.manual_seed(0)
     model = ViTMAEForPreTraining(config)
     opt = torch.optim.AdamW(model.parameters(), lr=args.lr, betas=(0.9, 0.95), weight_decay=0.05)
@@ -70,9 +81,11 @@ def main() -> None:
             bar.set_postfix(loss=f"{np.mean(losses[-50:]):.4f}")
     out = Path(args.out)
     model.vit.save_pretrained(out)  # the encoder only: what MAEEncoder.load reads
-    print(f"{out}: MAE encoder ({sum(p.numel() for p in model.vit.parameters()) / 1e6:.2f} M) after {args.steps} "
-          f"steps in {time.perf_counter() - t0:.0f} s; reconstruction loss {np.mean(losses[:50]):.4f} -> "
-          f"{np.mean(losses[-50:]):.4f} (normalised pixels of masked patches)")  # fmt: skip
+    print(
+        f"{out}: MAE encoder ({sum(p.numel() for p in model.vit.parameters()) / 1e6:.2f} M) after {args.steps} "
+        f"steps in {time.perf_counter() - t0:.0f} s; reconstruction loss {np.mean(losses[:50]):.4f} -> "
+        f"{np.mean(losses[-50:]):.4f} (normalised pixels of masked patches)"
+    )
 
 
 if __name__ == "__main__":

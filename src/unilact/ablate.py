@@ -40,12 +40,14 @@ def variants(tables=TABLES) -> list[Variant]:
     urd, u = ["u", "r", "d"], ["u"]
     out = []
     if "modality" in tables:
-        out += [Variant("none", "modality", None, label="none (no latent pretraining)"),
-                Variant("rgb", "modality", "rgb", label="RGB (Moto-style)"),
-                Variant("depth", "modality", "depth", label="depth"),
-                Variant("rgb+depth", "modality", "rgb+depth", label="RGB + depth (alternating)"),
-                Variant("unified", "modality", "unified", label="unified only"),
-                Variant("unilarn", "modality", "unilarn", label="unified + modality-specific (UniLARN)")]  # fmt: skip
+        out += [
+            Variant("none", "modality", None, label="none (no latent pretraining)"),
+            Variant("rgb", "modality", "rgb", label="RGB (Moto-style)"),
+            Variant("depth", "modality", "depth", label="depth"),
+            Variant("rgb+depth", "modality", "rgb+depth", label="RGB + depth (alternating)"),
+            Variant("unified", "modality", "unified", label="unified only"),
+            Variant("unilarn", "modality", "unilarn", label="unified + modality-specific (UniLARN)"),
+        ]
     if "outputs" in tables:
         for pre in (urd, u):
             for ft in (urd, u):
@@ -53,13 +55,22 @@ def variants(tables=TABLES) -> list[Variant]:
                 label = f"pretrain U→{{{','.join(x.upper() for x in pre)}}}, finetune U→{{{','.join(x.upper() for x in ft)}}}"
                 out.append(Variant(name, "outputs", "unilarn", {"targets": pre, "finetune_targets": ft}, label))
     if "task" in tables:
-        out += [Variant("single-task", "task", "unilarn", {"task": "single"}, "single-task"),
-                Variant("multi-task", "task", "unilarn", {"task": "multi"}, "multi-task")]  # fmt: skip
+        out += [
+            Variant("single-task", "task", "unilarn", {"task": "single"}, "single-task"),
+            Variant("multi-task", "task", "unilarn", {"task": "multi"}, "multi-task"),
+        ]
     return out
 
 
-def build_ablation(out: str | Path, cfg: Config, seeds: int = 1, tables=TABLES, dataset: str | Path | None = None,
-                   lams: dict[str, str | Path] | None = None, progress: bool = True) -> Pipeline:  # fmt: skip
+def build_ablation(
+    out: str | Path,
+    cfg: Config,
+    seeds: int = 1,
+    tables=TABLES,
+    dataset: str | Path | None = None,
+    lams: dict[str, str | Path] | None = None,
+    progress: bool = True,
+) -> Pipeline:
     """The ablation as pipeline stages. `lams` {mode: run dir}: stage-1 LAMs trained already (e.g.
     by `unilact pipeline` on the same dataset), used instead of training that mode again."""
     from unilact.errors import ConfigError
@@ -103,13 +114,21 @@ def build_ablation(out: str | Path, cfg: Config, seeds: int = 1, tables=TABLES, 
             if lam is not None:
                 init = pretrained.setdefault((v.lam_mode, _policy_key(c, FINETUNE_ONLY), seed), run / "pretrain")
                 if init == run / "pretrain":
-                    p.add(f"pretrain-{v.name}-s{seed}",
-                          lambda c=c, r=run, lam=lam: pretrain(lam, data, r / "pretrain", c, progress=progress))  # fmt: skip
+                    p.add(
+                        f"pretrain-{v.name}-s{seed}",
+                        lambda c=c, r=run, lam=lam: pretrain(lam, data, r / "pretrain", c, progress=progress),
+                    )
             ft_cfg = c if lam is not None else no_latent_cfg(c)  # no stage 2: the same total steps in stage 3
-            p.add(f"finetune-{v.name}-s{seed}",
-                  lambda c=ft_cfg, r=run, i=init: finetune(data, r / "finetune", c, init=i, progress=progress))  # fmt: skip
-            p.add(f"eval-{v.name}-s{seed}", lambda c=c, r=run: evaluate_stage(r / "finetune", r / "eval", c, progress,
-                                                                             episodes=c.eval.comparison_episodes))  # fmt: skip
+            p.add(
+                f"finetune-{v.name}-s{seed}",
+                lambda c=ft_cfg, r=run, i=init: finetune(data, r / "finetune", c, init=i, progress=progress),
+            )
+            p.add(
+                f"eval-{v.name}-s{seed}",
+                lambda c=c, r=run: evaluate_stage(
+                    r / "finetune", r / "eval", c, progress, episodes=c.eval.comparison_episodes
+                ),
+            )
     p.add("report", lambda: write_ablation_report(out, cfg, runs, seeds, lam_dir))
     return p
 
@@ -144,7 +163,9 @@ def _rates(out: Path, v: Variant, seeds: int) -> dict | None:
     if not results:
         return None
     return {k: [r[k] for r in results if r.get(k) is not None] for k in ("seen", "unseen", "overall")} | {
-        "n": len(results), "results": results}  # fmt: skip
+        "n": len(results),
+        "results": results,
+    }
 
 
 def _lam_steps(cfg: Config, lam_dir: dict[str, Path]) -> str:
@@ -166,19 +187,29 @@ def _fmt(values: list[float]) -> str:
     return f"{100 * np.mean(values):.1f} ± {100 * np.std(values):.1f}"
 
 
-def write_ablation_report(out: Path, cfg: Config, runs: list[Variant], seeds: int,
-                          lam_dir: dict[str, Path] | None = None) -> Path:  # fmt: skip
-    titles = {"modality": "(a) Latent modality of pretraining", "outputs": "(b) Output modalities",
-              "task": "(c) Single- vs multi-task latent targets"}  # fmt: skip
-    lines = ["# Ablations", "",
-             f"Success rate in % on Meta-World ({', '.join(cfg.eval.tasks)}), {cfg.eval.comparison_episodes} evaluation episodes per "
-             f"task on unseen layouts, mean ± std over {seeds} policy seed(s) (one LAM per mode). Seen tasks have demos; "
-             "unseen tasks only action-free video.", "",
-             f"Scale: stage 1 {_lam_steps(cfg, lam_dir or {})} at batch {cfg.lam_train.batch_size}; stage 2 "
-             f"{cfg.pretrain.steps} steps at batch {cfg.pretrain.batch_size}; stage 3 {cfg.finetune.steps} steps at "
-             f"batch {cfg.finetune.batch_size}, and {cfg.pretrain.steps + cfg.finetune.steps} for the variant without "
-             "latents (no stage 2: the same total optimiser steps). All settings: `config.yaml`.", "",
-             f"{policy_head_line(dataclasses.asdict(cfg.policy))}", ""]  # fmt: skip
+def write_ablation_report(
+    out: Path, cfg: Config, runs: list[Variant], seeds: int, lam_dir: dict[str, Path] | None = None
+) -> Path:
+    titles = {
+        "modality": "(a) Latent modality of pretraining",
+        "outputs": "(b) Output modalities",
+        "task": "(c) Single- vs multi-task latent targets",
+    }
+    lines = [
+        "# Ablations",
+        "",
+        f"Success rate in % on Meta-World ({', '.join(cfg.eval.tasks)}), {cfg.eval.comparison_episodes} evaluation episodes per "
+        f"task on unseen layouts, mean ± std over {seeds} policy seed(s) (one LAM per mode). Seen tasks have demos; "
+        "unseen tasks only action-free video.",
+        "",
+        f"Scale: stage 1 {_lam_steps(cfg, lam_dir or {})} at batch {cfg.lam_train.batch_size}; stage 2 "
+        f"{cfg.pretrain.steps} steps at batch {cfg.pretrain.batch_size}; stage 3 {cfg.finetune.steps} steps at "
+        f"batch {cfg.finetune.batch_size}, and {cfg.pretrain.steps + cfg.finetune.steps} for the variant without "
+        "latents (no stage 2: the same total optimiser steps). All settings: `config.yaml`.",
+        "",
+        f"{policy_head_line(dataclasses.asdict(cfg.policy))}",
+        "",
+    ]
     for table in dict.fromkeys(v.table for v in runs):
         lines += [f"## {titles[table]}", "", "| variant | seen | unseen | overall | seeds |", "|---|---|---|---|---|"]
         for v in (v for v in runs if v.table == table):
@@ -204,8 +235,10 @@ def _plot_taskwise(rgb: list[dict], uni: list[dict], path: Path) -> None:
     import matplotlib.pyplot as plt
 
     tasks = list(rgb[0]["tasks"])
-    mean = {name: [np.mean([r["tasks"][t]["rate"] for r in rs]) for t in tasks] for name, rs in
-            (("RGB latents (Moto-style)", rgb), ("unified latents (UniLACT)", uni))}  # fmt: skip
+    mean = {
+        name: [np.mean([r["tasks"][t]["rate"] for r in rs]) for t in tasks]
+        for name, rs in (("RGB latents (Moto-style)", rgb), ("unified latents (UniLACT)", uni))
+    }
     x = np.arange(len(tasks))
     fig, ax = plt.subplots(figsize=(max(6, len(tasks) * 0.9), 3.2))
     for i, (name, vals) in enumerate(mean.items()):

@@ -50,7 +50,6 @@ def _json_default(o):
     raise TypeError(f"not JSON serialisable: {type(o).__name__}")
 
 
-
 # What a writer leaves while it works: atomic_path's `<name>.tmp-<pid>-<thread>`, a cache build's
 # `<cache>.tmp-<pid>/` folder, and during a cache swap the previous cache as `<cache>.old-<pid>/`.
 _TMP = re.compile(r"\.tmp-(\d+)(?:-\d+)?$")
@@ -61,7 +60,9 @@ def _process_start(pid: int) -> float | None:
     """When process `pid` started (seconds since the epoch, from /proc), None where that is not known."""
     try:
         fields = Path(f"/proc/{pid}/stat").read_text().rpartition(")")[2].split()
-        boot = next(float(ln.split()[1]) for ln in Path("/proc/stat").read_text().splitlines() if ln.startswith("btime"))
+        boot = next(
+            float(ln.split()[1]) for ln in Path("/proc/stat").read_text().splitlines() if ln.startswith("btime")
+        )
         return boot + int(fields[19]) / os.sysconf("SC_CLK_TCK")
     except (OSError, ValueError, IndexError, StopIteration):
         return None
@@ -128,6 +129,10 @@ def remove_stale_temporaries(root: Path, recursive: bool = True, prefix: str = "
         if not recursive:
             break
     if found:
-        log.info("removed %d temporary file(s) or folder(s) an interrupted run left under %s: %s", len(found), root,
-                 ", ".join(str(p.relative_to(root)) for p in found[:8]))  # fmt: skip
+        log.info(
+            "removed %d temporary file(s) or folder(s) an interrupted run left under %s: %s",
+            len(found),
+            root,
+            ", ".join(str(p.relative_to(root)) for p in found[:8]),
+        )
     return found

@@ -95,11 +95,14 @@ def cmd_cache(args) -> int:
 def cmd_depth(args) -> int:
     from unilact.data.depth_fill import fill_depth
 
-    s = fill_depth(args.dataset, args.model, args.out, batch_size=args.batch_size, device=args.device,
-                   progress=not args.quiet)  # fmt: skip
+    s = fill_depth(
+        args.dataset, args.model, args.out, batch_size=args.batch_size, device=args.device, progress=not args.quiet
+    )
     kind = "metric" if s["is_metric"] else "relative (normalised per frame downstream)"
-    print(f"{s['out']}: {s['episodes']} episodes, {s['frames']} frames with {kind} depth "
-          f"in {s['seconds']:.1f} s ({s['frames_per_s']:.1f} frames/s)")  # fmt: skip
+    print(
+        f"{s['out']}: {s['episodes']} episodes, {s['frames']} frames with {kind} depth "
+        f"in {s['seconds']:.1f} s ({s['frames_per_s']:.1f} frames/s)"
+    )
     return 0
 
 
@@ -123,8 +126,9 @@ def cmd_lam_report(args) -> int:
 def cmd_label(args) -> int:
     from unilact.train.stage1 import label_dataset
 
-    cache = label_dataset(args.lam, args.dataset, batch_size=args.batch_size, progress=not args.quiet,
-                          label_set=args.name)
+    cache = label_dataset(
+        args.lam, args.dataset, batch_size=args.batch_size, progress=not args.quiet, label_set=args.name
+    )
     print(cache.describe())
     return 0
 
@@ -180,8 +184,9 @@ def cmd_ablate(args) -> int:
         if not sep or not run:
             raise ConfigError(f"ablate --lam {item!r}: expected MODE=RUN_DIR, e.g. unilarn=runs/pipeline/lam-unilact")
         lams[mode] = run
-    build_ablation(args.out, cfg, seeds=args.seeds, tables=tables, dataset=args.dataset, lams=lams,
-                   progress=not args.quiet).run()  # fmt: skip
+    build_ablation(
+        args.out, cfg, seeds=args.seeds, tables=tables, dataset=args.dataset, lams=lams, progress=not args.quiet
+    ).run()
     print(f"{args.out}: ablations done; report {args.out}/report.md")
     return 0
 
@@ -196,8 +201,10 @@ def cmd_study(args) -> int:
     if args.list:
         cells = len(study_cells(p.cfg))
         todo = sum(name.startswith("eval-") for name, _ in p.stages)
-        print(f"{args.out}: {cells} cells, {cells - todo} finished in {args.results or args.out}; "
-              f"{len(p.stages)} stages scheduled:")  # fmt: skip
+        print(
+            f"{args.out}: {cells} cells, {cells - todo} finished in {args.results or args.out}; "
+            f"{len(p.stages)} stages scheduled:"
+        )
         notes = running_notes(p)
         for i, (name, _) in enumerate(p.stages, 1):
             note = ": done earlier" if p.done(name) else f": {notes[name]}" if name in notes else ""
@@ -217,7 +224,10 @@ def cmd_study(args) -> int:
     if args.lane:
         print(f"{args.out}: lane {args.lane} has no unit left to run")
         return 0
-    print(f"{args.out}: study done; report {args.out}/report.md" + (f" and {args.results}/report.md" if args.results else ""))
+    print(
+        f"{args.out}: study done; report {args.out}/report.md"
+        + (f" and {args.results}/report.md" if args.results else "")
+    )
     return 0
 
 
@@ -233,9 +243,11 @@ def cmd_compare(args) -> int:
     summary = compare_results(groups, files, n_boot=args.n_boot, seed=args.boot_seed, across=across)
     text = compare_markdown(summary)
     print(text, end="")
-    for path, write in ((args.out, lambda p: write_text_atomic(p, text)),
-                        (args.json, lambda p: write_json_atomic(p, summary)),
-                        (args.plot, lambda p: plot_compare(summary, p))):  # fmt: skip
+    for path, write in (
+        (args.out, lambda p: write_text_atomic(p, text)),
+        (args.json, lambda p: write_json_atomic(p, summary)),
+        (args.plot, lambda p: plot_compare(summary, p)),
+    ):
         if path:
             Path(path).parent.mkdir(parents=True, exist_ok=True)
             write(Path(path))
@@ -248,8 +260,15 @@ def cmd_eval_calvin(args) -> int:
     from unilact.policy import Policy
 
     policy = Policy.from_pretrained(args.policy)
-    res = evaluate_calvin(policy, args.dataset_dir, args.out, num_chains=args.num_chains, ep_len=args.ep_len,
-                          execute=args.execute, progress=not args.quiet)  # fmt: skip
+    res = evaluate_calvin(
+        policy,
+        args.dataset_dir,
+        args.out,
+        num_chains=args.num_chains,
+        ep_len=args.ep_len,
+        execute=args.execute,
+        progress=not args.quiet,
+    )
     rates = ", ".join(f"{i}: {res['chain_sr'][i]:.3f}" for i in range(1, 6))
     print(f"{args.out}: Avg. Len {res['avg_seq_len']:.3f} over {res['num_chains']} chains; chain success {rates}")
     return 0
@@ -265,16 +284,31 @@ def cmd_eval_libero(args) -> int:
     check_suite(args.suite)  # before loading the policy
     out = Path(args.out or Path(args.policy) / f"eval-libero-{args.suite}")
     policy = Policy.from_pretrained(args.policy, device=args.device)
-    given = {"episodes": args.episodes, "camera": args.camera, "arm_scale": args.arm_scale,
-             "videos_per_task": args.videos_per_task}  # fmt: skip
-    res = evaluate_libero(policy, args.suite, out, tasks=args.tasks, max_steps=args.max_steps, execute=args.execute,
-                          resolution=args.resolution, resume=not args.no_resume, progress=not args.quiet,
-                          **{k: v for k, v in given.items() if v is not None})  # fmt: skip
+    given = {
+        "episodes": args.episodes,
+        "camera": args.camera,
+        "arm_scale": args.arm_scale,
+        "videos_per_task": args.videos_per_task,
+    }
+    res = evaluate_libero(
+        policy,
+        args.suite,
+        out,
+        tasks=args.tasks,
+        max_steps=args.max_steps,
+        execute=args.execute,
+        resolution=args.resolution,
+        resume=not args.no_resume,
+        progress=not args.quiet,
+        **{k: v for k, v in given.items() if v is not None},
+    )
     print(write_eval_markdown(res))
     t = res["timing"]
-    print(f"{out / 'eval.json'}: pc_success {res['pc_success']:.1f}; {res['env_steps']} policy steps, "
-          f"{t['sim_steps_per_s']} sim steps/s, {res['env_steps_per_s']} steps/s end to end; env creation "
-          f"{t['env_create_s_mean']} s, reset {t['reset_s_mean']} s, settle {t['settle_s_mean']} s (means)")  # fmt: skip
+    print(
+        f"{out / 'eval.json'}: pc_success {res['pc_success']:.1f}; {res['env_steps']} policy steps, "
+        f"{t['sim_steps_per_s']} sim steps/s, {res['env_steps_per_s']} steps/s end to end; env creation "
+        f"{t['env_create_s_mean']} s, reset {t['reset_s_mean']} s, settle {t['settle_s_mean']} s (means)"
+    )
     return 0
 
 
@@ -285,11 +319,22 @@ def cmd_serve(args) -> int:
     from unilact.policy import Policy
 
     policy = Policy.from_pretrained(args.policy, device=args.device)
-    print(f"serving {args.policy} on ws://{args.host}:{args.port} (GET /healthz; "
-          f"{'API key required' if args.api_key else 'no API key'}); Ctrl-C stops", flush=True)  # fmt: skip
-    serve(policy, host=args.host, port=args.port, api_key=args.api_key, image_key=args.image_key,
-          prompt_key=args.prompt_key, max_message_bytes=args.max_message_mb << 20, max_batch=args.max_batch,
-          allow_no_auth=args.allow_no_auth)  # fmt: skip
+    print(
+        f"serving {args.policy} on ws://{args.host}:{args.port} (GET /healthz; "
+        f"{'API key required' if args.api_key else 'no API key'}); Ctrl-C stops",
+        flush=True,
+    )
+    serve(
+        policy,
+        host=args.host,
+        port=args.port,
+        api_key=args.api_key,
+        image_key=args.image_key,
+        prompt_key=args.prompt_key,
+        max_message_bytes=args.max_message_mb << 20,
+        max_batch=args.max_batch,
+        allow_no_auth=args.allow_no_auth,
+    )
     return 0
 
 
@@ -299,8 +344,11 @@ def cmd_pipeline(args) -> int:
     cfg = _load(args, {"eval.pipeline_episodes": args.episodes})
     p = build_pipeline(args.out, cfg, progress=not args.quiet, lane=args.lane)
     p.run()  # while the baselines' lane runs beside it, this process leaves it a core (Pipeline._share_cores)
-    print(f"{args.out}: the {args.lane} lane's stages done" if args.lane else
-          f"{args.out}: every stage done; report {args.out}/report.md")  # fmt: skip
+    print(
+        f"{args.out}: the {args.lane} lane's stages done"
+        if args.lane
+        else f"{args.out}: every stage done; report {args.out}/report.md"
+    )
     return 0
 
 
@@ -333,17 +381,21 @@ def cmd_info(args) -> int:
     with torch.device("meta") if not cfg.lam.mae_dir else contextlib.nullcontext():
         lam = UniLARN(cfg.lam, unloaded_ok=True)
     trainable, total = count_parameters(lam), count_parameters(lam, trainable_only=False)
-    print(f"  stage 1 UniLARN ({cfg.lam.mode}, encoder {cfg.lam.encoder}): {trainable / 1e6:.2f} M trainable, "
-          f"{(total - trainable) / 1e6:.2f} M frozen")  # fmt: skip
+    print(
+        f"  stage 1 UniLARN ({cfg.lam.mode}, encoder {cfg.lam.encoder}): {trainable / 1e6:.2f} M trainable, "
+        f"{(total - trainable) / 1e6:.2f} M frozen"
+    )
     for name, part in (("IDM", lam.idm), ("FDM", lam.fdm)):
         print(f"    {name}s: {count_parameters(part) / 1e6:.2f} M trainable")
     from unilact.models.policy import policy_for_preset
 
     policy = policy_for_preset(cfg, action_dim=7, meta=not cfg.policy.mae_dir)
     trainable, total = count_parameters(policy), count_parameters(policy, trainable_only=False)
-    print(f"  stages 2-3 UniLACT GPT ({cfg.policy.depth} x {cfg.policy.width}, text {cfg.policy.text_encoder}, "
-          f"image encoder {cfg.policy.encoder}): {trainable / 1e6:.2f} M trainable, "
-          f"{(total - trainable) / 1e6:.2f} M frozen (the paper reports 89.8 M trainable)")  # fmt: skip
+    print(
+        f"  stages 2-3 UniLACT GPT ({cfg.policy.depth} x {cfg.policy.width}, text {cfg.policy.text_encoder}, "
+        f"image encoder {cfg.policy.encoder}): {trainable / 1e6:.2f} M trainable, "
+        f"{(total - trainable) / 1e6:.2f} M frozen (the paper reports 89.8 M trainable)"
+    )
     for name in ("gpt", "image", "text_proj", "visual_proj", "heads", "code_embed", "action_mlp"):
         if hasattr(policy, name):
             print(f"    {name}: {count_parameters(getattr(policy, name)) / 1e6:.2f} M trainable")
@@ -357,13 +409,19 @@ def _policy_info(run: str) -> int:
     model, meta = load_policy(run)
     trainable, total = count_parameters(model), count_parameters(model, trainable_only=False)
     latent = model.latent
-    print(f"{run}: {meta['stage']} run at step {meta.get('step')}, {trainable / 1e6:.2f} M trainable + "
-          f"{(total - trainable) / 1e6:.2f} M frozen parameters")  # fmt: skip
-    print(f"  GPT {model.cfg.depth} x {model.cfg.width}; actions: chunk {model.chunk} x {model.action_dim} dims "
-          f"(gripper dim {model.gripper_dim}); latents: "
-          f"{f'{latent.mode} LAM, N = {latent.queries}, targets {model.targets}' if latent else 'none'}")  # fmt: skip
-    print(f"  data: {meta['dataset']} at {meta['resolution']} px, {len(meta['train_episodes'])} training / "
-          f"{len(meta['val_episodes'])} held-out episodes; LAM {meta.get('lam')}; init {meta.get('init')}")  # fmt: skip
+    print(
+        f"{run}: {meta['stage']} run at step {meta.get('step')}, {trainable / 1e6:.2f} M trainable + "
+        f"{(total - trainable) / 1e6:.2f} M frozen parameters"
+    )
+    print(
+        f"  GPT {model.cfg.depth} x {model.cfg.width}; actions: chunk {model.chunk} x {model.action_dim} dims "
+        f"(gripper dim {model.gripper_dim}); latents: "
+        f"{f'{latent.mode} LAM, N = {latent.queries}, targets {model.targets}' if latent else 'none'}"
+    )
+    print(
+        f"  data: {meta['dataset']} at {meta['resolution']} px, {len(meta['train_episodes'])} training / "
+        f"{len(meta['val_episodes'])} held-out episodes; LAM {meta.get('lam')}; init {meta.get('init')}"
+    )
     return 0
 
 
@@ -455,8 +513,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--policy", required=True, help="a `unilact finetune` run directory")
     p.add_argument("--out", required=True, help="output folder: eval.json, success.png, videos/")
     p.add_argument("--tasks", help="mt10 or a,b,c (default: eval.tasks)")
-    p.add_argument("--dataset", help="the dataset the policy was fine-tuned on, whose camera, resolution and seen "
-                   "tasks the evaluation uses (default: the path stored in the policy's config.json)")
+    p.add_argument(
+        "--dataset",
+        help="the dataset the policy was fine-tuned on, whose camera, resolution and seen "
+        "tasks the evaluation uses (default: the path stored in the policy's config.json)",
+    )
     p.add_argument("--episodes", type=int, help="episodes per task")
     p.add_argument("--num-envs", type=int, help="envs stepped in lockstep with one batched policy call")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -475,7 +536,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("eval-libero", help="the LIBERO benchmark on its real simulator (install: make libero)")
     p.add_argument("--policy", required=True, help="a `unilact finetune` run directory (7-dim, or Meta-World's 4)")
-    p.add_argument("--suite", required=True, help="libero_spatial | libero_object | libero_goal | libero_10 | libero_90")
+    p.add_argument(
+        "--suite", required=True, help="libero_spatial | libero_object | libero_goal | libero_10 | libero_90"
+    )
     p.add_argument("--out", help="eval.json, success.png, videos/, episodes.jsonl (default: POLICY/eval-libero-SUITE)")
     p.add_argument("--tasks", help="task ids or names, comma-separated (default: all 10)")
     p.add_argument("--episodes", type=int, help="init states per task: the first N of the 50 (default: all)")
@@ -483,7 +546,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--execute", type=int, help="actions executed per policy call (default: the whole chunk)")
     p.add_argument("--camera", help="agentview (default) | robot0_eye_in_hand")
     p.add_argument("--resolution", type=int, help="render size in pixels (default: the policy's training resolution)")
-    p.add_argument("--arm-scale", type=float, help="4-dim Meta-World policies: LIBERO arm action per unit (default 0.2)")
+    p.add_argument(
+        "--arm-scale", type=float, help="4-dim Meta-World policies: LIBERO arm action per unit (default 0.2)"
+    )
     p.add_argument("--videos-per-task", type=int, help="videos of the first init states of each task (default 1)")
     p.add_argument("--no-resume", action="store_true", help="start over instead of continuing episodes.jsonl")
     p.add_argument("--device", default="cpu", help="cpu or cuda")
@@ -492,65 +557,108 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("serve", help="serve a trained policy over a websocket (openpi's protocol) for a real robot")
     p.add_argument("--policy", required=True, help="a `unilact finetune` run directory")
-    p.add_argument("--host", default="127.0.0.1",
-                   help="address to listen on (default 127.0.0.1: this machine only; 0.0.0.0: every interface, "
-                        "needs --api-key or --allow-no-auth)")  # fmt: skip
+    p.add_argument(
+        "--host",
+        default="127.0.0.1",
+        help="address to listen on (default 127.0.0.1: this machine only; 0.0.0.0: every interface, "
+        "needs --api-key or --allow-no-auth)",
+    )
     p.add_argument("--port", type=int, default=8000)
     p.add_argument("--api-key", help="require `Authorization: Api-Key KEY` from clients")
-    p.add_argument("--allow-no-auth", action="store_true",
-                   help="listen on a non-loopback --host without --api-key (anyone who reaches the port drives the robot)")  # fmt: skip
+    p.add_argument(
+        "--allow-no-auth",
+        action="store_true",
+        help="listen on a non-loopback --host without --api-key (anyone who reaches the port drives the robot)",
+    )
     p.add_argument("--image-key", default="observation/image", help="observation key of the RGB frame (H, W, 3) uint8")
     p.add_argument("--prompt-key", default="prompt", help="observation key of the instruction")
     p.add_argument("--device", default="cpu", help="cpu or cuda")
     p.add_argument("--max-message-mb", type=int, default=16, help="larger requests are refused (that client only)")
-    p.add_argument("--max-batch", type=int, default=1,
-                   help="serve up to this many waiting requests in one batched act (1 = bit-identical to act)")
+    p.add_argument(
+        "--max-batch",
+        type=int,
+        default=1,
+        help="serve up to this many waiting requests in one batched act (1 = bit-identical to act)",
+    )
     p.set_defaults(func=cmd_serve)
 
     p = sub.add_parser("pipeline", help="every stage on Meta-World: collect ... eval -> report.md (resumable)")
     p.add_argument("--out", required=True, help="pipeline directory (an interrupted run resumes)")
-    p.add_argument("--episodes", type=int, help="evaluation episodes per task (eval.pipeline_episodes; "
-                   "default: eval.episodes)")
+    p.add_argument(
+        "--episodes", type=int, help="evaluation episodes per task (eval.pipeline_episodes; default: eval.episodes)"
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.add_argument("--lane", help=argparse.SUPPRESS)  # the baselines' process of eval.pipeline_parallel
     _add_config_args(p)
     p.set_defaults(func=cmd_pipeline)
 
-    p = sub.add_parser("ablate", help="the paper's comparison tables (latent modality, output modalities, single/multi)")
+    p = sub.add_parser(
+        "ablate", help="the paper's comparison tables (latent modality, output modalities, single/multi)"
+    )
     p.add_argument("--out", required=True, help="ablation directory (an interrupted run resumes)")
     p.add_argument("--dataset", help="an existing dataset to use (default: collect one with the preset)")
     p.add_argument("--seeds", type=int, default=1, help="policy seeds per variant (mean +- std)")
-    p.add_argument("--episodes", type=int, help="evaluation episodes per task (eval.pipeline_episodes; "
-                   "default: eval.episodes)")
+    p.add_argument(
+        "--episodes", type=int, help="evaluation episodes per task (eval.pipeline_episodes; default: eval.episodes)"
+    )
     p.add_argument("--tables", default="modality,outputs,task", help="which tables: modality,outputs,task")
-    p.add_argument("--lam", action="append", default=[], metavar="MODE=RUN",
-                   help="use a LAM trained already on this dataset for MODE (repeatable), e.g. rgb=runs/p/lam-rgb")  # fmt: skip
+    p.add_argument(
+        "--lam",
+        action="append",
+        default=[],
+        metavar="MODE=RUN",
+        help="use a LAM trained already on this dataset for MODE (repeatable), e.g. rgb=runs/p/lam-rgb",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     _add_config_args(p)
     p.set_defaults(func=cmd_ablate)
 
-    p = sub.add_parser("study", help="the multi-seed paired study: UniLACT vs RGB-only vs no latents per demo budget "
-                       "(resumable, docs/study.md)")  # fmt: skip
+    p = sub.add_parser(
+        "study",
+        help="the multi-seed paired study: UniLACT vs RGB-only vs no latents per demo budget "
+        "(resumable, docs/study.md)",
+    )
     p.add_argument("--out", required=True, help="study directory (an interrupted study resumes)")
-    p.add_argument("--results", help="folder that receives each finished cell (eval.json, small config and meta) and "
-                   "the report, e.g. docs/results/study-cpu; cells found there with the same settings are not run "
-                   "again (default: --out)")  # fmt: skip
-    p.add_argument("--report-only", action="store_true", help="write report.md / study.json / plots from the cells "
-                   "finished so far (missing cells marked) and run nothing")  # fmt: skip
+    p.add_argument(
+        "--results",
+        help="folder that receives each finished cell (eval.json, small config and meta) and "
+        "the report, e.g. docs/results/study-cpu; cells found there with the same settings are not run "
+        "again (default: --out)",
+    )
+    p.add_argument(
+        "--report-only",
+        action="store_true",
+        help="write report.md / study.json / plots from the cells "
+        "finished so far (missing cells marked) and run nothing",
+    )
     p.add_argument("--list", action="store_true", help="print the stages that would run, and run nothing")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.add_argument("--lane", type=int, default=0, help=argparse.SUPPRESS)  # a lane process that lane 0 started
     _add_config_args(p)
     p.set_defaults(func=cmd_study)
 
-    p = sub.add_parser("compare", help="per-task table and paired differences of eval.json results you trained "
-                       "yourself, several seeds per name (docs/eval.md)")  # fmt: skip
-    p.add_argument("runs", nargs="+", metavar="NAME=EVAL[,EVAL...]",
-                   help="a variant's eval.json files (or `unilact eval --out` folders), one per training seed")
-    p.add_argument("--tasks", help="compare over these tasks only (a,b,c; every result must have run them), "
-                   "e.g. a 10-task pipeline evaluation against 7-task runs")  # fmt: skip
-    p.add_argument("--across", metavar="SETTING[,SETTING]", help="evaluation settings the results may differ in "
-                   "on purpose (e.g. camera), or code, torch, lam; any other difference is refused")  # fmt: skip
+    p = sub.add_parser(
+        "compare",
+        help="per-task table and paired differences of eval.json results you trained "
+        "yourself, several seeds per name (docs/eval.md)",
+    )
+    p.add_argument(
+        "runs",
+        nargs="+",
+        metavar="NAME=EVAL[,EVAL...]",
+        help="a variant's eval.json files (or `unilact eval --out` folders), one per training seed",
+    )
+    p.add_argument(
+        "--tasks",
+        help="compare over these tasks only (a,b,c; every result must have run them), "
+        "e.g. a 10-task pipeline evaluation against 7-task runs",
+    )
+    p.add_argument(
+        "--across",
+        metavar="SETTING[,SETTING]",
+        help="evaluation settings the results may differ in "
+        "on purpose (e.g. camera), or code, torch, lam; any other difference is refused",
+    )
     p.add_argument("--out", help="also write the Markdown report here")
     p.add_argument("--json", help="also write the summary (fractions, intervals) as JSON here")
     p.add_argument("--plot", help="also write a per-task bar chart (PNG) here")
@@ -558,8 +666,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--boot-seed", type=int, default=0, help="bootstrap RNG seed (the report is deterministic)")
     p.set_defaults(func=cmd_compare)
 
-    p = sub.add_parser("export-lerobot", help="write a fine-tuned run as a LeRobot policy folder (needs the "
-                       "lerobot_policy_unilact plugin; docs/lerobot.md)")  # fmt: skip
+    p = sub.add_parser(
+        "export-lerobot",
+        help="write a fine-tuned run as a LeRobot policy folder (needs the "
+        "lerobot_policy_unilact plugin; docs/lerobot.md)",
+    )
     p.add_argument("run", help="a `unilact finetune` run directory")
     p.add_argument("out", help="the LeRobot policy folder to write (must not exist or be empty)")
     p.add_argument("--image-key", help="the camera feature the policy reads (default: the run's dataset's RGB camera)")

@@ -127,7 +127,13 @@ class CollectConfig:
         lo_hi = self.play_detour_steps
         if len(lo_hi) != 2 or not 1 <= lo_hi[0] <= lo_hi[1]:
             raise ConfigError(f"collect.play_detour_steps={lo_hi} must be [min, max] with 1 <= min <= max")
-        rates = (self.play_noise_std, self.play_detour_rate, self.play_pause_rate, self.play_detour_m, self.play_grip_switch)
+        rates = (
+            self.play_noise_std,
+            self.play_detour_rate,
+            self.play_pause_rate,
+            self.play_detour_m,
+            self.play_grip_switch,
+        )
         if min(rates) < 0 or self.play_detour_rate + self.play_pause_rate > 1 or self.play_noise_steps < 1:
             raise ConfigError(
                 f"collect.play_noise_std, play_detour_rate, play_pause_rate, play_detour_m, play_grip_switch must be >= 0 (rates "
@@ -209,8 +215,19 @@ class DataConfig:
 
     # What a LAM fixes for stages 2-3 on its own dataset: the cache its labels sit in, the H they were
     # made at, the split.
-    LAM_KEYS = ("rgb_key", "depth_key", "resolution", "depth_norm", "depth_near", "depth_far", "depth_invalid_fill",
-                "frame_offset", "frame_offset_s", "holdout", "split_seed")  # fmt: skip
+    LAM_KEYS = (
+        "rgb_key",
+        "depth_key",
+        "resolution",
+        "depth_norm",
+        "depth_near",
+        "depth_far",
+        "depth_invalid_fill",
+        "frame_offset",
+        "frame_offset_s",
+        "holdout",
+        "split_seed",
+    )
     # What it fixes on another dataset (pretrained on OXE, fine-tuned on CALVIN): how the frames reach
     # it. Camera keys, split and H in frames belong to each dataset; H must span what the LAM's does.
     LAM_FRAME_KEYS = ("resolution", "depth_norm", "depth_near", "depth_far", "depth_invalid_fill")
@@ -316,8 +333,11 @@ class LAMConfig:
                 raise ConfigError(
                     f"lam.image_size={self.image_size} is not a multiple of lam.{name}={getattr(self, name)}"
                 )
-        for w, h, name in ((self.width, self.heads, "width"), (self.enc_width, self.enc_heads, "enc_width"),
-                           (self.fdm_width, self.fdm_heads, "fdm_width")):  # fmt: skip
+        for w, h, name in (
+            (self.width, self.heads, "width"),
+            (self.enc_width, self.enc_heads, "enc_width"),
+            (self.fdm_width, self.fdm_heads, "fdm_width"),
+        ):
             if w % h:
                 raise ConfigError(f"lam.{name}={w} is not divisible by its heads={h}")
         if self.quantiser not in ("vq", "fsq"):
@@ -331,8 +351,10 @@ class LAMConfig:
                 sizes["unified_codebook_size"] = self.unified_codebook_size
             bad = {k: v for k, v in sizes.items() if v != grid}
             if bad:
-                raise ConfigError(f"lam.fsq_levels={self.fsq_levels} make {grid} codes; lam.{', lam.'.join(bad)} "
-                                  f"= {', '.join(map(str, bad.values()))} must equal it")  # fmt: skip
+                raise ConfigError(
+                    f"lam.fsq_levels={self.fsq_levels} make {grid} codes; lam.{', lam.'.join(bad)} "
+                    f"= {', '.join(map(str, bad.values()))} must equal it"
+                )
         if self.changed_weight < 0:
             raise ConfigError(f"lam.changed_weight={self.changed_weight} must be >= 0")
         if not 0 <= self.vq_dead_code_ratio < 1 or not 0 < self.vq_decay < 1:
@@ -406,15 +428,21 @@ class TrainConfig:
     def refuse_demo_budget(self, section: str) -> None:
         """Stages 1-2 train on every non-held-out episode without actions: a demo budget is stage 3's."""
         if self.demos_per_task is not None:
-            raise ConfigError(f"{section}.demos_per_task={self.demos_per_task}: stage {'1' if section == 'lam_train' else '2'} "
-                              "trains on every non-held-out episode (video and demo, no actions); the demo budget "
-                              "is a fine-tuning key, finetune.demos_per_task")  # fmt: skip
+            raise ConfigError(
+                f"{section}.demos_per_task={self.demos_per_task}: stage {'1' if section == 'lam_train' else '2'} "
+                "trains on every non-held-out episode (video and demo, no actions); the demo budget "
+                "is a fine-tuning key, finetune.demos_per_task"
+            )
         if self.tasks is not None:
-            raise ConfigError(f"{section}.tasks={self.tasks}: stages 1-2 train on every task's non-held-out "
-                              "episodes; choosing the demos' tasks is a fine-tuning key, finetune.tasks")  # fmt: skip
+            raise ConfigError(
+                f"{section}.tasks={self.tasks}: stages 1-2 train on every task's non-held-out "
+                "episodes; choosing the demos' tasks is a fine-tuning key, finetune.tasks"
+            )
         if self.task_balance:
-            raise ConfigError(f"{section}.task_balance=true: stages 1-2 draw every non-held-out frame once per "
-                              "epoch; balancing the demos' tasks is a fine-tuning key, finetune.task_balance")  # fmt: skip
+            raise ConfigError(
+                f"{section}.task_balance=true: stages 1-2 draw every non-held-out frame once per "
+                "epoch; balancing the demos' tasks is a fine-tuning key, finetune.task_balance"
+            )
 
 
 TARGETS = ("u", "r", "d")  # latent target modalities of stages 2-3: unified, RGB, depth
@@ -522,14 +550,20 @@ class PolicyConfig:
         if self.encoder not in ("vit", "mae", "conv"):
             raise ConfigError(f"policy.encoder={self.encoder!r} must be 'vit', 'mae' or 'conv'")
         if self.encoder == "conv" and self.visual_pool:
-            raise ConfigError(f"policy.visual_pool={self.visual_pool} pools a patch grid; the 'conv' encoder has keypoint "
-                              "tokens (set policy.visual_pool=0)")  # fmt: skip
+            raise ConfigError(
+                f"policy.visual_pool={self.visual_pool} pools a patch grid; the 'conv' encoder has keypoint "
+                "tokens (set policy.visual_pool=0)"
+            )
         if self.encoder == "conv" and (not self.conv_channels or self.keypoints < 1):
-            raise ConfigError(f"policy.conv_channels={self.conv_channels} / keypoints={self.keypoints}: need at least one "
-                              "conv layer and one keypoint")  # fmt: skip
+            raise ConfigError(
+                f"policy.conv_channels={self.conv_channels} / keypoints={self.keypoints}: need at least one "
+                "conv layer and one keypoint"
+            )
         if self.conv_init not in ("gpt2", "fan_in") or self.conv_first_kernel not in (1, 3, 5, 7):
-            raise ConfigError(f"policy.conv_init={self.conv_init!r} must be 'gpt2' or 'fan_in' and "
-                              f"policy.conv_first_kernel={self.conv_first_kernel} one of 1, 3, 5, 7")  # fmt: skip
+            raise ConfigError(
+                f"policy.conv_init={self.conv_init!r} must be 'gpt2' or 'fan_in' and "
+                f"policy.conv_first_kernel={self.conv_first_kernel} one of 1, 3, 5, 7"
+            )
         if self.image_size % self.patch:
             raise ConfigError(f"policy.image_size={self.image_size} is not a multiple of policy.patch={self.patch}")
         for w, h, name in ((self.width, self.heads, "width"), (self.enc_width, self.enc_heads, "enc_width")):
@@ -548,17 +582,23 @@ class PolicyConfig:
         if self.skip_input not in ("tokens", "keypoints"):
             raise ConfigError(f"policy.skip_input={self.skip_input!r} must be 'tokens' or 'keypoints'")
         if self.skip_input == "keypoints" and (self.encoder != "conv" or not self.action_skip):
-            raise ConfigError(f"policy.skip_input='keypoints' reads the conv encoder's keypoints on the skip route; it "
-                              f"needs policy.encoder='conv' (is {self.encoder!r}) and policy.action_skip=true")  # fmt: skip
+            raise ConfigError(
+                f"policy.skip_input='keypoints' reads the conv encoder's keypoints on the skip route; it "
+                f"needs policy.encoder='conv' (is {self.encoder!r}) and policy.action_skip=true"
+            )
         if self.plan_source not in ("labels", "predicted"):
             raise ConfigError(f"policy.plan_source={self.plan_source!r} must be 'labels' or 'predicted'")
         if self.plan_source != "labels" and self.action_context != "codes":
-            raise ConfigError(f"policy.plan_source={self.plan_source!r} chooses the codes the action head reads with "
-                              f"action_context='codes'; with action_context={self.action_context!r} the head reads "
-                              "no codes, so it cannot apply (leave it at 'labels')")  # fmt: skip
+            raise ConfigError(
+                f"policy.plan_source={self.plan_source!r} chooses the codes the action head reads with "
+                f"action_context='codes'; with action_context={self.action_context!r} the head reads "
+                "no codes, so it cannot apply (leave it at 'labels')"
+            )
         if self.action_context != "all" and not self.action_skip:
-            raise ConfigError(f"policy.action_context={self.action_context!r} hides o_t and the text from the action queries; "
-                              "it needs policy.action_skip=true to see them at all")  # fmt: skip
+            raise ConfigError(
+                f"policy.action_context={self.action_context!r} hides o_t and the text from the action queries; "
+                "it needs policy.action_skip=true to see them at all"
+            )
         if not 0.0 <= self.latent_mask_prob <= 1.0 or not 0.0 <= self.dropout < 1.0:
             raise ConfigError(
                 f"policy.latent_mask_prob={self.latent_mask_prob} must be in [0, 1] and dropout={self.dropout} in [0, 1)"
@@ -566,7 +606,15 @@ class PolicyConfig:
 
 
 # The settings that make a policy's action head: what `policy_head_line` reports.
-HEAD_KEYS = ("action_skip", "skip_input", "action_context", "plan_source", "latent_weight", "arm_weight", "gripper_weight")
+HEAD_KEYS = (
+    "action_skip",
+    "skip_input",
+    "action_context",
+    "plan_source",
+    "latent_weight",
+    "arm_weight",
+    "gripper_weight",
+)
 
 
 def policy_head_line(policy: dict) -> str:
@@ -579,11 +627,16 @@ def policy_head_line(policy: dict) -> str:
         head = f"the cpu presets' skip route (policy.action_skip: the action MLP also reads {reads} and the text)"
     else:
         head = "the paper's (the action MLP reads the action queries alone)"
-    context = {"all": "the text, o_t and the latents, as in the paper", "latents": "the latent segment only",
-               "codes": f"nothing, the plan's codes ({p['plan_source']}) joining the skip route"}[p["action_context"]]  # fmt: skip
-    return (f"Policy head: {head}; action queries attend to {context} (policy.action_context={p['action_context']}); "
-            f"stage-3 loss {p['latent_weight']:g} · L_latent + {p['arm_weight']:g} · L1(arm) + "
-            f"{p['gripper_weight']:g} · BCE(gripper) (policy.latent_weight, arm_weight, gripper_weight).")
+    context = {
+        "all": "the text, o_t and the latents, as in the paper",
+        "latents": "the latent segment only",
+        "codes": f"nothing, the plan's codes ({p['plan_source']}) joining the skip route",
+    }[p["action_context"]]
+    return (
+        f"Policy head: {head}; action queries attend to {context} (policy.action_context={p['action_context']}); "
+        f"stage-3 loss {p['latent_weight']:g} · L_latent + {p['arm_weight']:g} · L1(arm) + "
+        f"{p['gripper_weight']:g} · BCE(gripper) (policy.latent_weight, arm_weight, gripper_weight)."
+    )
 
 
 @dataclass
@@ -645,8 +698,15 @@ class EvalConfig:
 
 
 # `unilact study` variants -> the stage-1 mode of their latents (None: no latent pretraining)
-STUDY_VARIANTS = {"unilact": "unilarn", "rgb": "rgb", "depth": "depth", "unified": "unified",
-                  "rgb+depth": "rgb+depth", "none": None, "none-ft": None}  # fmt: skip
+STUDY_VARIANTS = {
+    "unilact": "unilarn",
+    "rgb": "rgb",
+    "depth": "depth",
+    "unified": "unified",
+    "rgb+depth": "rgb+depth",
+    "none": None,
+    "none-ft": None,
+}
 
 
 @dataclass
@@ -700,8 +760,10 @@ class StudyConfig:
         if bad or not self.budgets or len(set(self.budgets)) < len(self.budgets):
             raise ConfigError(f"study.budgets={self.budgets}: need distinct demo budgets, each an int >= 1 or 'all'")
         if min(self.seeds, self.episodes_per_task, self.pool_episodes_per_task, self.n_boot) < 1:
-            raise ConfigError(f"study.seeds={self.seeds}, episodes_per_task={self.episodes_per_task}, "
-                              f"pool_episodes_per_task={self.pool_episodes_per_task}, n_boot={self.n_boot} must be >= 1")  # fmt: skip
+            raise ConfigError(
+                f"study.seeds={self.seeds}, episodes_per_task={self.episodes_per_task}, "
+                f"pool_episodes_per_task={self.pool_episodes_per_task}, n_boot={self.n_boot} must be >= 1"
+            )
         if not 0.0 <= self.demo_fraction <= 1.0:
             raise ConfigError(f"study.demo_fraction={self.demo_fraction} must be within [0, 1]")
 

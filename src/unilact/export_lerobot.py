@@ -30,8 +30,9 @@ def dataset_features(run_meta: dict) -> dict[str, tuple]:
     return out
 
 
-def export_lerobot(run: str | Path, out: str | Path, image_key: str | None = None,
-                   n_action_steps: int | None = None) -> Path:  # fmt: skip
+def export_lerobot(
+    run: str | Path, out: str | Path, image_key: str | None = None, n_action_steps: int | None = None
+) -> Path:
     """Write the LeRobot policy folder `out` for the fine-tuned run `run` -> out."""
     from unilact.train.stage2 import read_policy_meta
 
@@ -41,12 +42,16 @@ def export_lerobot(run: str | Path, out: str | Path, image_key: str | None = Non
         from lerobot_policy_unilact.modeling_unilact import UniLACTPolicy
         from lerobot_policy_unilact.processor_unilact import make_unilact_pre_post_processors
     except ImportError as e:
-        raise UnilactError(f"export-lerobot needs LeRobot and the plugin ({e}); install both into one venv: "
-                           "pip install -e plugins/lerobot_policy_unilact (docs/lerobot.md)") from None  # fmt: skip
+        raise UnilactError(
+            f"export-lerobot needs LeRobot and the plugin ({e}); install both into one venv: "
+            "pip install -e plugins/lerobot_policy_unilact (docs/lerobot.md)"
+        ) from None
     meta = read_policy_meta(run)
     if meta.get("stage") != "finetune":
-        raise ConfigError(f"{run}: a {meta.get('stage')!r} run has no trained action head; fine-tune it first "
-                          "(`unilact finetune --init`, or lerobot-train --policy.type=unilact --policy.run=RUN)")  # fmt: skip
+        raise ConfigError(
+            f"{run}: a {meta.get('stage')!r} run has no trained action head; fine-tune it first "
+            "(`unilact finetune --init`, or lerobot-train --policy.type=unilact --policy.run=RUN)"
+        )
     out = Path(out)
     if out.exists() and any(out.iterdir()):
         raise ConfigError(f"{out}: exists and is not empty; choose another OUT")
@@ -55,10 +60,13 @@ def export_lerobot(run: str | Path, out: str | Path, image_key: str | None = Non
         cameras[image_key] = (3, meta["resolution"], meta["resolution"])
     key = choose_image_key(cameras, image_key)
     config = UniLACTConfig(
-        run=str(run), image_key=key, n_action_steps=n_action_steps, device="cpu",
+        run=str(run),
+        image_key=key,
+        n_action_steps=n_action_steps,
+        device="cpu",
         input_features={key: PolicyFeature(type=FeatureType.VISUAL, shape=cameras[key])},
         output_features={ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(meta["action_dim"],))},
-    )  # fmt: skip
+    )
     policy = UniLACTPolicy(config)
     policy.save_pretrained(out)
     pre, post = make_unilact_pre_post_processors(config)

@@ -96,8 +96,9 @@ def check_units(p: Stages, units: list[Unit]) -> None:
         seen_stages.update(u.stages)
 
 
-def run_lane(p: Stages, units: list[Unit], lane: int = 0, poll_s: float = 5.0,
-             watch: Callable[[], None] | None = None) -> list[str]:  # fmt: skip
+def run_lane(
+    p: Stages, units: list[Unit], lane: int = 0, poll_s: float = 5.0, watch: Callable[[], None] | None = None
+) -> list[str]:
     """Run units of `p` (inside `p.running()`) until every unit is done by this lane or another;
     returns the units this lane ran. `watch()` is called between units and while waiting (it
     raises to stop, e.g. when another lane's process failed)."""
@@ -133,8 +134,10 @@ def run_lane(p: Stages, units: list[Unit], lane: int = 0, poll_s: float = 5.0,
         if unit is None:
             if not said_waiting:
                 left = ", ".join(u.name for u in todo[:3]) + (", ..." if len(todo) > 3 else "")
-                print(f"lane {lane}: waiting: the units left ({left}) are running in another lane or need "
-                      "one that is", flush=True)  # fmt: skip
+                print(
+                    f"lane {lane}: waiting: the units left ({left}) are running in another lane or need one that is",
+                    flush=True,
+                )
                 said_waiting = True
             time.sleep(poll_s)
             continue

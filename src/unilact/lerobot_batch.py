@@ -28,7 +28,9 @@ IMAGE_PREFIX = "observation.image"  # observation.image (envs) and observation.i
 
 def is_rgb_key(key: str, shape) -> bool:
     """An RGB camera feature: an observation.image* key with 3 channels (depth has 1)."""
-    return key.startswith(IMAGE_PREFIX) and len(shape) == 3 and 3 in (shape[0], shape[-1]) and not key.endswith("_depth")
+    return (
+        key.startswith(IMAGE_PREFIX) and len(shape) == 3 and 3 in (shape[0], shape[-1]) and not key.endswith("_depth")
+    )
 
 
 def choose_image_key(features: dict[str, tuple], wanted: str | None) -> str:
@@ -37,12 +39,15 @@ def choose_image_key(features: dict[str, tuple], wanted: str | None) -> str:
     rgb = [k for k, shape in features.items() if is_rgb_key(k, shape)]
     if wanted is not None:
         if wanted not in features:
-            raise ConfigError(f"image_key {wanted!r} is not an image feature of the dataset / env; its RGB cameras: "
-                              f"{rgb}, its image features: {sorted(features)}")  # fmt: skip
+            raise ConfigError(
+                f"image_key {wanted!r} is not an image feature of the dataset / env; its RGB cameras: "
+                f"{rgb}, its image features: {sorted(features)}"
+            )
         return wanted
     if len(rgb) != 1:
-        raise ConfigError(f"image_key is unset and the features hold {len(rgb)} RGB cameras {rgb}; name one with "
-                          "--policy.image_key")  # fmt: skip
+        raise ConfigError(
+            f"image_key is unset and the features hold {len(rgb)} RGB cameras {rgb}; name one with --policy.image_key"
+        )
     return rgb[0]
 
 
@@ -56,7 +61,9 @@ def frames_uint8(images: torch.Tensor) -> np.ndarray:
     return x.permute(0, 2, 3, 1).contiguous().numpy()
 
 
-def model_rgb(images: torch.Tensor, resolution: int, shift: int = 0, rng: np.random.Generator | None = None) -> torch.Tensor:
+def model_rgb(
+    images: torch.Tensor, resolution: int, shift: int = 0, rng: np.random.Generator | None = None
+) -> torch.Tensor:
     """(B, 3, H, W) LeRobot images -> (B, 3, S, S) uint8 as the training cache holds them (PIL
     antialiased bilinear, `resize_rgb`), with stage 3's random shift of `shift` pixels when given."""
     frames = resize_rgb(frames_uint8(images), resolution)  # (B, S, S, 3)
@@ -93,10 +100,18 @@ def image_of(batch: dict, image_key: str) -> torch.Tensor:
     return images[:, 0] if images.ndim == 5 else images  # (B, 2, 3, H, W) [o_t, o_{t+H}]: the current frame
 
 
-def stage3_batch(batch: dict, image_key: str, resolution: int, label_names: list[str] = (), queries: int = 0,
-                 shift: int = 0, rng: np.random.Generator | None = None,
-                 task_map: dict[str, str] | None = None, labels: dict[str, torch.Tensor] | None = None,
-                 labelled: torch.Tensor | None = None) -> dict:  # fmt: skip
+def stage3_batch(
+    batch: dict,
+    image_key: str,
+    resolution: int,
+    label_names: list[str] = (),
+    queries: int = 0,
+    shift: int = 0,
+    rng: np.random.Generator | None = None,
+    task_map: dict[str, str] | None = None,
+    labels: dict[str, torch.Tensor] | None = None,
+    labelled: torch.Tensor | None = None,
+) -> dict:
     """A LeRobot training batch -> the batch `train.stage3.finetune_step_loss` takes: rgb (B, 3, S, S)
     uint8, instruction, actions (B, k, A), action_mask (B, k), and the latent labels: `labels`
     {name: (B, N)} with `labelled` (B,) (`lerobot_labels.BatchLabeller`), or none (every code -1,

@@ -64,8 +64,9 @@ class BatchLabeller:
         return depth_norm.resolve_mode(self.data.depth_norm, metric)
 
     @torch.no_grad()
-    def __call__(self, batch: dict, image_key: str, depth_key: str | None = None,
-                 depth_metric: bool = True) -> tuple[dict[str, torch.Tensor], torch.Tensor]:  # fmt: skip
+    def __call__(
+        self, batch: dict, image_key: str, depth_key: str | None = None, depth_metric: bool = True
+    ) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
         """-> ({code name: (B, N) long indices}, (B,) bool: which frames have a label). Frames whose
         t+H LeRobot padded (`<key>_is_pad`, past the episode's end) get -1, as in the cache."""
         o_t, o_h = {}, {}
@@ -77,8 +78,10 @@ class BatchLabeller:
         valid = ~pad_of(batch, image_key)
         if self.needs_depth:
             if depth_key is None or depth_key not in batch:
-                raise ConfigError(f"the LAM {self.run} reads depth, and the batch has no depth feature {depth_key!r}; "
-                                  f"keys: {sorted(batch)}")  # fmt: skip
+                raise ConfigError(
+                    f"the LAM {self.run} reads depth, and the batch has no depth feature {depth_key!r}; "
+                    f"keys: {sorted(batch)}"
+                )
             depth = pair_of(batch, depth_key)  # (B, 2, 1, H, W) millimetres
             mode = self.depth_mode(depth_metric)
             for dst, k in ((o_t, 0), (o_h, 1)):
@@ -104,8 +107,10 @@ def pair_of(batch: dict, key: str) -> torch.Tensor:
         raise ConfigError(f"the batch has no {key!r}; keys: {sorted(batch)}")
     x = batch[key]
     if x.ndim < 2 or x.shape[1] != PAIR:
-        raise ConfigError(f"{key}: shape {tuple(x.shape)} has no (o_t, o_t+H) pair on dim 1; the latent loss needs "
-                          "observation_delta_indices [0, H] (UniLACTConfig sets them when latent_loss is on)")  # fmt: skip
+        raise ConfigError(
+            f"{key}: shape {tuple(x.shape)} has no (o_t, o_t+H) pair on dim 1; the latent loss needs "
+            "observation_delta_indices [0, H] (UniLACTConfig sets them when latent_loss is on)"
+        )
     return x
 
 

@@ -66,8 +66,14 @@ def _raise_exit(signum, frame):
 
 
 class Pipeline:
-    def __init__(self, out: str | Path, cfg: Config, progress: bool = True, status: str = "pipeline.json",
-                 unchecked: tuple[str, ...] = ()):  # fmt: skip
+    def __init__(
+        self,
+        out: str | Path,
+        cfg: Config,
+        progress: bool = True,
+        status: str = "pipeline.json",
+        unchecked: tuple[str, ...] = (),
+    ):
         """`unchecked`: "section.key" settings that may differ from the run found in `out`
         (how it is run, not what it computes)."""
         self.out, self.cfg, self.progress, self.unchecked = Path(out), cfg, progress, unchecked
@@ -90,7 +96,9 @@ class Pipeline:
         if needs:
             self.needs[name] = needs
 
-    def add_background(self, name: str, argv: Callable[[], list[str]], then: Callable[[], object] | None = None) -> None:
+    def add_background(
+        self, name: str, argv: Callable[[], list[str]], then: Callable[[], object] | None = None
+    ) -> None:
         """A stage run as a subprocess (`argv()` prepares its inputs and gives its command line)
         beside the stages after it, one at a time, each with one torch thread; `then()` runs in
         this process when it has succeeded, before its marker is written. Its output goes to
@@ -173,14 +181,19 @@ class Pipeline:
     def statuses(self) -> dict[str, dict]:
         """{status file name: its stages} of every process that ran stages in `out` (this one, the
         study's other lanes, the pipeline's baselines)."""
-        return {path.name: json.loads(path.read_text()).get("stages", {}) for path in sorted(self.out.glob("pipeline*.json"))}
+        return {
+            path.name: json.loads(path.read_text()).get("stages", {})
+            for path in sorted(self.out.glob("pipeline*.json"))
+        }
 
     def started_before(self, name: str) -> bool:
         """Whether a run (of this process's lane or another's) started stage `name` and stopped
         before finishing it: this run resumes it, and its time is this run's part only."""
         return any(st.get(name, {}).get("state") in ("running", "failed") for st in self.statuses().values())
 
-    def _finish(self, name: str, head: str, seconds: float, finished: float | None = None, resumed: bool = False) -> None:
+    def _finish(
+        self, name: str, head: str, seconds: float, finished: float | None = None, resumed: bool = False
+    ) -> None:
         finished = time.time() if finished is None else finished
         mark = {"seconds": seconds, "finished": finished, "cpu": cpu_name()} | ({"resumed": True} if resumed else {})
         write_json_atomic(self.out / ".done" / f"{name}.json", mark)
@@ -222,8 +235,9 @@ class Pipeline:
         if rc != 0:
             self._set(job.name, {"state": "failed", "returncode": rc, "log": str(job.log)})
             tail = job.log.read_text(errors="replace").strip().splitlines()[-5:]
-            raise UnilactError(f"background stage {job.name} failed (exit {rc}); its log {job.log} ends:\n  "
-                               + "\n  ".join(tail))  # fmt: skip
+            raise UnilactError(
+                f"background stage {job.name} failed (exit {rc}); its log {job.log} ends:\n  " + "\n  ".join(tail)
+            )
         seconds = round(job.ended - job.t0, 1)
         # `then` (e.g. the study's export of a cell) sees the stage's own time before it is marked done
         self._set(job.name, {"state": "finishing", "seconds": seconds, "finished": job.ended_wall})
@@ -261,12 +275,17 @@ def dataset_protocol(dataset: str | Path) -> tuple[list[str], str, int]:
     """Seen tasks, camera and resolution of a `unilact collect` dataset (its meta/unilact.json)."""
     meta = Path(dataset) / "meta" / "unilact.json"
     if not meta.is_file():
-        raise DatasetError(f"{dataset}: no meta/unilact.json; Meta-World evaluation takes its camera, resolution "
-                           "and seen tasks from a dataset written by `unilact collect`")  # fmt: skip
+        raise DatasetError(
+            f"{dataset}: no meta/unilact.json; Meta-World evaluation takes its camera, resolution "
+            "and seen tasks from a dataset written by `unilact collect`"
+        )
     info = json.loads(meta.read_text())
     collect = info.get("collect", {})
-    for key, value in (("seen_tasks", info.get("seen_tasks")), ("collect.camera", collect.get("camera")),
-                       ("collect.resolution", collect.get("resolution"))):  # fmt: skip
+    for key, value in (
+        ("seen_tasks", info.get("seen_tasks")),
+        ("collect.camera", collect.get("camera")),
+        ("collect.resolution", collect.get("resolution")),
+    ):
         if value is None:
             raise DatasetError(f"{meta}: field {key!r} is missing (not written by `unilact collect`?)")
     return info["seen_tasks"], collect["camera"], int(collect["resolution"])
@@ -280,19 +299,29 @@ def policy_dataset(policy_dir: str | Path, meta: dict, dataset: str | Path | Non
     config = Path(policy_dir) / "config.json"
     if dataset is None:
         if not meta.get("dataset"):
-            raise ConfigError(f"{config}: names no dataset; pass --dataset PATH, the dataset the policy was fine-tuned on")
+            raise ConfigError(
+                f"{config}: names no dataset; pass --dataset PATH, the dataset the policy was fine-tuned on"
+            )
         dataset = meta["dataset"]
     path = Path(dataset)
     if not path.is_dir():
         where = "" if path.is_absolute() else f" (a relative path, resolved from {Path.cwd()})"
-        raise DatasetError(f"{config}: the policy's dataset {str(path)!r}{where} is not there (moved or deleted?); "
-                           "pass --dataset PATH, the dataset it was fine-tuned on, to take the evaluation protocol "
-                           "(camera, resolution, seen tasks) from it")  # fmt: skip
+        raise DatasetError(
+            f"{config}: the policy's dataset {str(path)!r}{where} is not there (moved or deleted?); "
+            "pass --dataset PATH, the dataset it was fine-tuned on, to take the evaluation protocol "
+            "(camera, resolution, seen tasks) from it"
+        )
     return path.resolve()
 
 
-def evaluate_stage(policy_dir: Path, out: Path, cfg: Config, progress: bool = True,
-                   dataset: str | Path | None = None, episodes: int | None = None) -> dict:  # fmt: skip
+def evaluate_stage(
+    policy_dir: Path,
+    out: Path,
+    cfg: Config,
+    progress: bool = True,
+    dataset: str | Path | None = None,
+    episodes: int | None = None,
+) -> dict:
     """Closed-loop evaluation of a fine-tuned policy with `cfg.eval` (`episodes` per task instead
     of eval.episodes, if given), on the protocol of its dataset (`policy_dataset`; `dataset`
     overrides the path its config.json stores). Layouts come from eval.seed alone, so every
@@ -303,13 +332,28 @@ def evaluate_stage(policy_dir: Path, out: Path, cfg: Config, progress: bool = Tr
     from unilact.policy import Policy
 
     ev = cfg.eval
-    device = "cuda" if torch.cuda.is_available() else "cpu"  # on a GPU box its GPU: ViT-L takes seconds per call on a CPU
+    device = (
+        "cuda" if torch.cuda.is_available() else "cpu"
+    )  # on a GPU box its GPU: ViT-L takes seconds per call on a CPU
     policy = Policy.from_pretrained(policy_dir, device=device, decode=ev.decode)
     seen, camera, resolution = dataset_protocol(policy_dataset(policy_dir, policy.meta, dataset))
     episodes = ev.episodes if episodes is None else episodes
-    return evaluate(policy, ev.tasks, out, episodes=episodes, seen_tasks=seen, max_steps=ev.max_steps,
-                    execute=ev.execute, seed=ev.seed, num_envs=ev.num_envs, videos_per_task=ev.videos_per_task,
-                    camera=camera, resolution=resolution, instructions=ev.instructions, progress=progress)  # fmt: skip
+    return evaluate(
+        policy,
+        ev.tasks,
+        out,
+        episodes=episodes,
+        seen_tasks=seen,
+        max_steps=ev.max_steps,
+        execute=ev.execute,
+        seed=ev.seed,
+        num_envs=ev.num_envs,
+        videos_per_task=ev.videos_per_task,
+        camera=camera,
+        resolution=resolution,
+        instructions=ev.instructions,
+        progress=progress,
+    )
 
 
 def with_lam_mode(cfg: Config, mode: str) -> Config:
@@ -319,12 +363,17 @@ def with_lam_mode(cfg: Config, mode: str) -> Config:
 
 def with_policy_seed(cfg: Config, seed: int, **policy) -> Config:
     """`cfg` for policy seed `seed` (the stage-2 and stage-3 seeds), PolicyConfig fields `policy` changed."""
-    return dataclasses.replace(cfg, policy=dataclasses.replace(cfg.policy, **policy),
-                               pretrain=dataclasses.replace(cfg.pretrain, seed=seed),
-                               finetune=dataclasses.replace(cfg.finetune, seed=seed))  # fmt: skip
+    return dataclasses.replace(
+        cfg,
+        policy=dataclasses.replace(cfg.policy, **policy),
+        pretrain=dataclasses.replace(cfg.pretrain, seed=seed),
+        finetune=dataclasses.replace(cfg.finetune, seed=seed),
+    )
 
 
-def add_lam_stages(p: Pipeline, data: Path, cfg: Config, modes, given: dict[str, Path] | None = None) -> dict[str, Path]:
+def add_lam_stages(
+    p: Pipeline, data: Path, cfg: Config, modes, given: dict[str, Path] | None = None
+) -> dict[str, Path]:
     """Stages `train-lam-MODE` (into p.out/lam-MODE, unless `given` holds a trained LAM of that
     mode) and `label-MODE` for every mode -> {mode: LAM run}: one LAM per mode, shared by every
     policy that uses it."""
@@ -405,8 +454,13 @@ def variant_lam_cfg(cfg: Config, name: str) -> Config:
 
 def add_eval(p: Pipeline, out: Path, cfg: Config, name: str, needs: str | None = None) -> None:
     """Stage `eval-NAME`: out/finetune-NAME in closed loop, eval.comparison_episodes per task."""
-    p.add(f"eval-{name}", lambda: evaluate_stage(out / f"finetune-{name}", out / f"eval-{name}", cfg, p.progress,
-                                                 episodes=cfg.eval.comparison_episodes), needs=needs)  # fmt: skip
+    p.add(
+        f"eval-{name}",
+        lambda: evaluate_stage(
+            out / f"finetune-{name}", out / f"eval-{name}", cfg, p.progress, episodes=cfg.eval.comparison_episodes
+        ),
+        needs=needs,
+    )
 
 
 def add_variant_stages(p: Pipeline, out: Path, cfg: Config, latent_variants: list[str], train_lam: bool = True) -> None:
@@ -426,8 +480,9 @@ def add_variant_stages(p: Pipeline, out: Path, cfg: Config, latent_variants: lis
         add_eval(p, out, cfg, name)
 
 
-def add_none_stages(p: Pipeline, out: Path, cfg: Config, train: bool = True, evaluate: bool = True,
-                    needs: bool = False) -> None:  # fmt: skip
+def add_none_stages(
+    p: Pipeline, out: Path, cfg: Config, train: bool = True, evaluate: bool = True, needs: bool = False
+) -> None:
     """finetune-/eval-NAME for the no-latent rows of eval.baselines (`none`: pretrain + finetune
     steps, `none-ft`: finetune steps, the pretrained variants' action-supervised ones); `needs`: each
     evaluation waits for its fine-tuning in the background process."""
@@ -437,16 +492,29 @@ def add_none_stages(p: Pipeline, out: Path, cfg: Config, train: bool = True, eva
         if name not in cfg.eval.baselines:
             continue
         if train:
-            p.add(f"finetune-{name}", lambda c=c, n=name: finetune(out / "data", out / f"finetune-{n}", c,
-                                                                   progress=p.progress))  # fmt: skip
+            p.add(
+                f"finetune-{name}",
+                lambda c=c, n=name: finetune(out / "data", out / f"finetune-{n}", c, progress=p.progress),
+            )
         if evaluate:
             add_eval(p, out, cfg, name, needs=f"finetune-{name}" if needs else None)
 
 
 def lane_command(out: Path) -> list[str]:
     """The background process of a parallel pipeline: the same run's config, the baselines' lane."""
-    return [sys.executable, "-m", "unilact.cli", "pipeline", "--out", str(out), "--preset", str(out / "config.yaml"),
-            "--lane", LANE, "--quiet"]  # fmt: skip
+    return [
+        sys.executable,
+        "-m",
+        "unilact.cli",
+        "pipeline",
+        "--out",
+        str(out),
+        "--preset",
+        str(out / "config.yaml"),
+        "--lane",
+        LANE,
+        "--quiet",
+    ]
 
 
 def wall_minutes(out: Path) -> float:
@@ -477,29 +545,41 @@ def write_pipeline_report(out: Path, cfg: Config) -> Path:
     procs = stage_seconds(out)
     if LANE in procs:
         main, lane = (sum(procs[k].values()) / 60 for k in ("main", LANE))
-        timing = (f"{wall_minutes(out):.1f} min from the first stage's start to the last one's end; the stages took "
-                  f"{main:.1f} min in the main process and {lane:.1f} min in the baselines' process beside it "
-                  "(`eval.pipeline_parallel`, one torch thread).")  # fmt: skip
+        timing = (
+            f"{wall_minutes(out):.1f} min from the first stage's start to the last one's end; the stages took "
+            f"{main:.1f} min in the main process and {lane:.1f} min in the baselines' process beside it "
+            "(`eval.pipeline_parallel`, one torch thread)."
+        )
     else:
         timing = f"{sum(procs.get('main', {}).values()) / 60:.1f} min in total."
-    lines = ["# UniLACT pipeline report", "",
-             f"Preset values: see `config.yaml`. Wall time of the stages on this machine: {timing}", "",
-             f"{policy_head_line(dataclasses.asdict(cfg.policy))}", "",
-             "## Protocol", "",
-             f"- Seen tasks (action-labelled demos for fine-tuning): {', '.join(seen) or 'none'}.",
-             f"- Unseen tasks (action-free video only): {', '.join(unseen) or 'none'}.",
-             f"- Stages 1-2 use every episode (video and demo); stage 3 uses the `demo` episodes of the seen "
-             f"tasks ({cfg.collect.demo_fraction:.0%} of their episodes). One split per dataset: "
-             f"{cfg.data.holdout:.0%} of each task's demo and video episodes are held out of every stage.",
-             f"- Optimiser steps: {cfg.pretrain.steps} of latent pretraining + {cfg.finetune.steps} of fine-tuning "
-             f"for the pretrained variants; {cfg.pretrain.steps + cfg.finetune.steps} of fine-tuning for the "
-             "no-latent baseline (the same total)"
-             + (f" and, as `none-ft`, {cfg.finetune.steps} (the same action steps)" if "none-ft" in cfg.eval.baselines
-                else "") + "; every variant fine-tunes on the same frames.",
-             f"- Evaluation: {_episodes_note(cfg)} on layout seeds disjoint from collection, the same layouts "
-             f"for every policy (paired), {cfg.eval.max_steps}-step limit, success = the env's success flag; "
-             f"instructions: {cfg.eval.instructions}.",
-             ""]  # fmt: skip
+    lines = [
+        "# UniLACT pipeline report",
+        "",
+        f"Preset values: see `config.yaml`. Wall time of the stages on this machine: {timing}",
+        "",
+        f"{policy_head_line(dataclasses.asdict(cfg.policy))}",
+        "",
+        "## Protocol",
+        "",
+        f"- Seen tasks (action-labelled demos for fine-tuning): {', '.join(seen) or 'none'}.",
+        f"- Unseen tasks (action-free video only): {', '.join(unseen) or 'none'}.",
+        f"- Stages 1-2 use every episode (video and demo); stage 3 uses the `demo` episodes of the seen "
+        f"tasks ({cfg.collect.demo_fraction:.0%} of their episodes). One split per dataset: "
+        f"{cfg.data.holdout:.0%} of each task's demo and video episodes are held out of every stage.",
+        f"- Optimiser steps: {cfg.pretrain.steps} of latent pretraining + {cfg.finetune.steps} of fine-tuning "
+        f"for the pretrained variants; {cfg.pretrain.steps + cfg.finetune.steps} of fine-tuning for the "
+        "no-latent baseline (the same total)"
+        + (
+            f" and, as `none-ft`, {cfg.finetune.steps} (the same action steps)"
+            if "none-ft" in cfg.eval.baselines
+            else ""
+        )
+        + "; every variant fine-tunes on the same frames.",
+        f"- Evaluation: {_episodes_note(cfg)} on layout seeds disjoint from collection, the same layouts "
+        f"for every policy (paired), {cfg.eval.max_steps}-step limit, success = the env's success flag; "
+        f"instructions: {cfg.eval.instructions}.",
+        "",
+    ]
     results = {}
     for name in ["unilact", *cfg.eval.baselines]:
         path = out / f"eval-{name}" / "eval.json"
@@ -508,15 +588,18 @@ def write_pipeline_report(out: Path, cfg: Config) -> Path:
     if results:
         lines += ["## Success rates (%)", "", "| policy | seen | unseen | overall |", "|---|---|---|---|"]
         total, ft = cfg.pretrain.steps + cfg.finetune.steps, cfg.finetune.steps
-        label = {"unilact": f"UniLACT ({cfg.lam.mode} latents)", "rgb": "RGB-only latents (Moto-style)",
-                 "none": f"no latent pretraining ({total:,} steps)", "none-ft": f"no latent pretraining ({ft:,} steps)"}  # fmt: skip
+        label = {
+            "unilact": f"UniLACT ({cfg.lam.mode} latents)",
+            "rgb": "RGB-only latents (Moto-style)",
+            "none": f"no latent pretraining ({total:,} steps)",
+            "none-ft": f"no latent pretraining ({ft:,} steps)",
+        }
         for name, r in results.items():
             lines.append(f"| {label[name]} | {_pct(r['seen'])} | {_pct(r['unseen'])} | {_pct(r['overall'])} |")
         lines.append("")
         lines += paired_table(results, label)
         for name, r in results.items():
-            lines += [f"### {label[name]}", "", write_eval_markdown(r), "",
-                      f"![success](eval-{name}/success.png)", ""]  # fmt: skip
+            lines += [f"### {label[name]}", "", write_eval_markdown(r), "", f"![success](eval-{name}/success.png)", ""]
     for name in ["unilact", *[b for b in cfg.eval.baselines if b == "rgb"]]:
         for stage in (f"lam-{name}/lam_report.md", f"pretrain-{name}/report.md", f"finetune-{name}/report.md"):
             if (out / stage).is_file():
@@ -543,13 +626,19 @@ def paired_table(results: dict[str, dict], label: dict[str, str]) -> list[str]:
     pairs = [(a, b) for a, b in PAIRS if a in results and b in results]
     if not pairs:
         return []
-    lines = ["### Paired differences (percentage points, 95% paired-bootstrap interval)", "",
-             "Mean over tasks of the per-task difference in success rate; episode indices are resampled within "
-             "each task, the same for both policies (they ran the same layouts). An interval that contains 0 is "
-             "no difference.", "",
-             f"Coverage: {COVERS['episodes']} (one trained policy per variant: another training seed could give "
-             "another difference; `unilact study` or `unilact compare` over several seeds measures that).", "",
-             "| difference | seen | unseen |", "|---|---|---|"]  # fmt: skip
+    lines = [
+        "### Paired differences (percentage points, 95% paired-bootstrap interval)",
+        "",
+        "Mean over tasks of the per-task difference in success rate; episode indices are resampled within "
+        "each task, the same for both policies (they ran the same layouts). An interval that contains 0 is "
+        "no difference.",
+        "",
+        f"Coverage: {COVERS['episodes']} (one trained policy per variant: another training seed could give "
+        "another difference; `unilact study` or `unilact compare` over several seeds measures that).",
+        "",
+        "| difference | seen | unseen |",
+        "|---|---|---|",
+    ]
     for a, b in pairs:
         cells = [format_difference(paired_difference(results[a], results[b], seen=s)) for s in (True, False)]
         lines.append(f"| {label[a]} − {label[b]} | {cells[0]} | {cells[1]} |")
@@ -560,11 +649,11 @@ def _episodes_note(cfg: Config) -> str:
     ev = cfg.eval
     if ev.comparison_episodes == ev.episodes:
         return f"{ev.episodes} episodes per task"
-    return (f"{ev.comparison_episodes} episodes per task (`eval.pipeline_episodes`; `unilact eval` reports use "
-            f"eval.episodes = {ev.episodes})")  # fmt: skip
+    return (
+        f"{ev.comparison_episodes} episodes per task (`eval.pipeline_episodes`; `unilact eval` reports use "
+        f"eval.episodes = {ev.episodes})"
+    )
 
 
 def _pct(x: float | None) -> str:
     return "–" if x is None else f"{100 * x:.1f}"
-
-

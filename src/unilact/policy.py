@@ -43,8 +43,14 @@ def policy_camera(meta: dict) -> dict | None:
 
 
 class Policy:
-    def __init__(self, model, meta: dict, device: str | torch.device = "cpu", decode: bool | None = None,
-                 run: str | Path | None = None):  # fmt: skip
+    def __init__(
+        self,
+        model,
+        meta: dict,
+        device: str | torch.device = "cpu",
+        decode: bool | None = None,
+        run: str | Path | None = None,
+    ):
         self.model = model.to(device).eval()
         self.meta, self.device = meta, torch.device(device)
         self.run = Path(run).resolve() if run is not None else None  # the run directory it was loaded from

@@ -44,8 +44,16 @@ from unilact.lanes import Unit, exclusive, held_elsewhere, run_lane, unit_done
 from unilact.pipeline import Pipeline, add_lam_stages, no_latent_cfg, with_lam_mode, with_policy_seed, write_text_atomic
 
 # Comparisons reported, in this order, for each pair whose two variants the study runs.
-PAIRS = (("unilact", "rgb"), ("unilact", "none"), ("rgb", "none"), ("unilact", "none-ft"), ("rgb", "none-ft"),
-         ("unilact", "unified"), ("unilact", "depth"), ("unilact", "rgb+depth"))  # fmt: skip
+PAIRS = (
+    ("unilact", "rgb"),
+    ("unilact", "none"),
+    ("rgb", "none"),
+    ("unilact", "none-ft"),
+    ("rgb", "none-ft"),
+    ("unilact", "unified"),
+    ("unilact", "depth"),
+    ("unilact", "rgb+depth"),
+)
 SPLITS = ("seen", "unseen")
 # Keys that cannot change a cell's outcome, left out of the settings a finished cell is matched on.
 IGNORED = {"collect": ("workers",), "eval": ("baselines", "episodes", "videos_per_task")}
@@ -79,10 +87,12 @@ def study_config(cfg: Config) -> Config:
     """The config every stage of the study runs with: the preset's, with the study's pool
     (collect.episodes_per_task, collect.demo_fraction) and evaluation episodes (eval.pipeline_episodes)."""
     st = cfg.study
-    collect = dataclasses.replace(cfg.collect, episodes_per_task=st.pool_episodes_per_task,
-                                  demo_fraction=st.demo_fraction)  # fmt: skip
-    return dataclasses.replace(cfg, collect=collect,
-                               eval=dataclasses.replace(cfg.eval, pipeline_episodes=st.episodes_per_task))  # fmt: skip
+    collect = dataclasses.replace(
+        cfg.collect, episodes_per_task=st.pool_episodes_per_task, demo_fraction=st.demo_fraction
+    )
+    return dataclasses.replace(
+        cfg, collect=collect, eval=dataclasses.replace(cfg.eval, pipeline_episodes=st.episodes_per_task)
+    )
 
 
 def pretrain_config(cfg: Config, variant: str, seed: int) -> Config:
@@ -123,9 +133,11 @@ def finished_cells(results: Path, cfg: Config, cells: list[Cell]) -> dict[Cell, 
         want = cell_settings(cfg, c)
         had = with_new_defaults(record.get("settings") or {}, want)
         if had != want:
-            raise ConfigError(f"{folder / 'cell.json'}: a finished cell with other settings "
-                              f"({_differences(had, want)}); use another --results, "
-                              "or delete that cell to run it again")  # fmt: skip
+            raise ConfigError(
+                f"{folder / 'cell.json'}: a finished cell with other settings "
+                f"({_differences(had, want)}); use another --results, "
+                "or delete that cell to run it again"
+            )
         found[c] = {"record": record, "eval": json.loads((folder / "eval.json").read_text())}
     return found
 
@@ -170,8 +182,10 @@ def check_results_folder(out: Path, results: Path) -> None:
     if bound.is_file():
         was = json.loads(bound.read_text())["results"]
         if was != str(results.resolve()):
-            raise ConfigError(f"{out}: its finished cells were copied into {was}, not {results}; use --results {was}, "
-                              f"or copy {was}/cells into {results} and start another --out")  # fmt: skip
+            raise ConfigError(
+                f"{out}: its finished cells were copied into {was}, not {results}; use --results {was}, "
+                f"or copy {was}/cells into {results} and start another --out"
+            )
 
 
 def export_cell(p: Pipeline, run: Path, results: Path, cell: Cell, settings: dict) -> Path:
@@ -188,15 +202,22 @@ def export_cell(p: Pipeline, run: Path, results: Path, cell: Cell, settings: dic
     meta = json.loads((run / "finetune" / "config.json").read_text())
     wall = json.loads((run / "eval" / "eval.json").read_text()).get("wall_s")
     done = _done_times(p.out)
-    mine = {k: done.get(k, {}).get("seconds") for k in (f"pretrain-{cell.variant}-s{cell.seed}", f"finetune-{cell.name}")}
+    mine = {
+        k: done.get(k, {}).get("seconds") for k in (f"pretrain-{cell.variant}-s{cell.seed}", f"finetune-{cell.name}")
+    }
     finished = time.time()
-    record = {"cell": dataclasses.asdict(cell), "demos_per_task": meta.get("demos_per_task"),
-              "train_episodes": len(meta.get("train_episodes", [])), "val_episodes": len(meta.get("val_episodes", [])),
-              "seconds": {**mine, f"eval-{cell.name}": wall},
-              "resumed": sorted(k for k in mine if done.get(k, {}).get("resumed")),  # seconds: the last run's part
-              "git": _git_revision(), "finished": finished,
-              "torch_threads": torch.get_num_threads(),  # results are bit-identical only at the same count
-              "settings": settings}  # fmt: skip
+    record = {
+        "cell": dataclasses.asdict(cell),
+        "demos_per_task": meta.get("demos_per_task"),
+        "train_episodes": len(meta.get("train_episodes", [])),
+        "val_episodes": len(meta.get("val_episodes", [])),
+        "seconds": {**mine, f"eval-{cell.name}": wall},
+        "resumed": sorted(k for k in mine if done.get(k, {}).get("resumed")),  # seconds: the last run's part
+        "git": _git_revision(),
+        "finished": finished,
+        "torch_threads": torch.get_num_threads(),  # results are bit-identical only at the same count
+        "settings": settings,
+    }
     write_json_atomic(tmp / "cell.json", record)
     shutil.rmtree(dest, ignore_errors=True)
     tmp.replace(dest)
@@ -204,8 +225,11 @@ def export_cell(p: Pipeline, run: Path, results: Path, cell: Cell, settings: dic
         write_json_atomic(p.out / "results-folder.json", {"results": str(results.resolve())})
     # a background evaluation's own process time (the pipeline sets it before calling this); in-process: its rollouts
     mine_eval = p.status["stages"].get(f"eval-{cell.name}", {})
-    took = ({k: mine_eval.get(k) for k in ("seconds", "finished")} if mine_eval.get("finished")
-            else {"seconds": wall, "finished": finished})  # fmt: skip
+    took = (
+        {k: mine_eval.get(k) for k in ("seconds", "finished")}
+        if mine_eval.get("finished")
+        else {"seconds": wall, "finished": finished}
+    )
     eval_time = {f"eval-{cell.name}": {**took, "cpu": cpu_name()}}
     _merge_stage_times(results, {**done, **eval_time})
     return dest
@@ -217,8 +241,12 @@ def _done_times(out: Path) -> dict:
     for marker in sorted((out / ".done").glob("*.json")):
         rec = json.loads(marker.read_text())
         if marker.stem != "report" and rec.get("seconds") is not None:
-            times[marker.stem] = {"seconds": rec["seconds"], "finished": rec.get("finished"), "cpu": rec.get("cpu"),
-                                  **({"resumed": True} if rec.get("resumed") else {})}  # fmt: skip
+            times[marker.stem] = {
+                "seconds": rec["seconds"],
+                "finished": rec.get("finished"),
+                "cpu": rec.get("cpu"),
+                **({"resumed": True} if rec.get("resumed") else {}),
+            }
     return times
 
 
@@ -260,8 +288,9 @@ def _git_revision() -> str | None:
 # ---------------------------------------------------------------- the stages
 
 
-def build_study(out: str | Path, cfg: Config, results: str | Path | None = None, progress: bool = True,
-                lane: int = 0) -> Pipeline:  # fmt: skip
+def build_study(
+    out: str | Path, cfg: Config, results: str | Path | None = None, progress: bool = True, lane: int = 0
+) -> Pipeline:
     """The study as pipeline stages, less every cell already finished in `results` (default `out`)
     and every stage that only finished cells need; `p.units` groups them for lanes. `lane`: which
     of study.lanes processes this is (its status file; lane 0 is the one started by hand)."""
@@ -294,13 +323,21 @@ def build_study(out: str | Path, cfg: Config, results: str | Path | None = None,
         stage2 = f"pretrain-{c.variant}-s{c.seed}"
         if c.lam_mode and (c.variant, c.seed) not in pretrained:
             pretrained.add((c.variant, c.seed))
-            p.add(stage2, lambda c=c, i=init: pretrain(
-                lams[c.lam_mode], data, i, pretrain_config(cfg, c.variant, c.seed), progress=progress))  # fmt: skip
-            p.add(f"transfer-{c.variant}-s{c.seed}",  # its latents on held-out seen and video-only tasks
-                  lambda c=c, i=init: export_transfer(i, results, f"{c.variant}-s{c.seed}"))  # fmt: skip
+            p.add(
+                stage2,
+                lambda c=c, i=init: pretrain(
+                    lams[c.lam_mode], data, i, pretrain_config(cfg, c.variant, c.seed), progress=progress
+                ),
+            )
+            p.add(
+                f"transfer-{c.variant}-s{c.seed}",  # its latents on held-out seen and video-only tasks
+                lambda c=c, i=init: export_transfer(i, results, f"{c.variant}-s{c.seed}"),
+            )
             p.units.append(Unit(stage2, [stage2, f"transfer-{c.variant}-s{c.seed}"], [f"lam-{c.lam_mode}"]))
-        p.add(f"finetune-{c.name}", lambda r=run, cc=cc, i=init: finetune(data, r / "finetune", cc, init=i,
-                                                                          progress=progress))  # fmt: skip
+        p.add(
+            f"finetune-{c.name}",
+            lambda r=run, cc=cc, i=init: finetune(data, r / "finetune", cc, init=i, progress=progress),
+        )
         cell_stages = [f"finetune-{c.name}"]
         if c.lam_mode:  # its actions on held-out windows from its own latents, the LAM's (oracle plan), none
             p.add(f"oracle-plan-{c.name}", lambda r=run, c=c: export_oracle_plan(r / "finetune", results, c.name))
@@ -312,6 +349,7 @@ def build_study(out: str | Path, cfg: Config, results: str | Path | None = None,
         if cfg.study.background_eval and cfg.study.lanes == 1:  # beside the next cell's training, in its own process
             p.add_background(f"eval-{c.name}", lambda r=run, cc=cc: eval_command(r, cc), then=export)
         else:
+
             def evaluate(r=run, cc=cc, export=export):
                 evaluate_stage(r / "finetune", r / "eval", cc, progress, episodes=cc.eval.comparison_episodes)
                 export()
@@ -359,7 +397,9 @@ def running_notes(p: Pipeline, now: float | None = None) -> dict[str, str]:
     and the time left at its rate so far; for one whose lane has gone, that it resumes."""
     now = time.time() if now is None else now
     unit_of = {s: u.name for u in p.units for s in u.stages}
-    latest: dict[str, tuple[float, str]] = {}  # stage -> (started, lane): a stage resumed by another lane is in both files
+    latest: dict[
+        str, tuple[float, str]
+    ] = {}  # stage -> (started, lane): a stage resumed by another lane is in both files
     for file_name, stages in p.statuses().items():
         m = re.fullmatch(r"pipeline(?:-lane(\d+))?\.json", file_name)
         if not m:
@@ -382,8 +422,11 @@ def _training_note(out: Path, stage: str) -> str:
     m = re.fullmatch(r"(train-lam|pretrain|finetune)-(.+)", stage)
     if not m:
         return ""
-    run, section = {"train-lam": (out / f"lam-{m[2]}", "lam_train"), "pretrain": (out / "runs" / m[2] / "pretrain", "pretrain"),
-                    "finetune": (out / "runs" / m[2] / "finetune", "finetune")}[m[1]]  # fmt: skip
+    run, section = {
+        "train-lam": (out / f"lam-{m[2]}", "lam_train"),
+        "pretrain": (out / "runs" / m[2] / "pretrain", "pretrain"),
+        "finetune": (out / "runs" / m[2] / "finetune", "finetune"),
+    }[m[1]]
     metrics, config = run / "metrics.jsonl", run / "config.yaml"
     if not (metrics.is_file() and config.is_file()):
         return ""
@@ -397,17 +440,34 @@ def _training_note(out: Path, stage: str) -> str:
         return ""
     step, total = int(last["step"]), int(train["steps"])
     steps_per_s = last["train/samples_per_s"] / (train.get("batch_size", 1) * train.get("grad_accum", 1))
-    left = f", about {_duration((total - step) / steps_per_s)} left at {steps_per_s:.2f} steps/s" if steps_per_s > 0 else ""
+    left = (
+        f", about {_duration((total - step) / steps_per_s)} left at {steps_per_s:.2f} steps/s"
+        if steps_per_s > 0
+        else ""
+    )
     return f"; step {step:,} of {total:,}{left}"
 
 
 def _start_lane(out: Path, results: Path | None, k: int) -> tuple[subprocess.Popen, Path]:
     log_path = out / "logs" / f"lane-{k}.log"
     log_path.parent.mkdir(parents=True, exist_ok=True)
-    cmd = [sys.executable, "-m", "unilact.cli", "study", "--preset", str(out / "config.yaml"), "--out", str(out),
-           "--quiet", "--lane", str(k)] + (["--results", str(results)] if results else [])  # fmt: skip
+    cmd = [
+        sys.executable,
+        "-m",
+        "unilact.cli",
+        "study",
+        "--preset",
+        str(out / "config.yaml"),
+        "--out",
+        str(out),
+        "--quiet",
+        "--lane",
+        str(k),
+    ] + (["--results", str(results)] if results else [])
     with open(log_path, "a") as log_file:  # a resumed study keeps what the lane's earlier runs said
-        proc = subprocess.Popen(cmd, stdout=log_file, stderr=subprocess.STDOUT, env={**os.environ, "OMP_NUM_THREADS": "1"})
+        proc = subprocess.Popen(
+            cmd, stdout=log_file, stderr=subprocess.STDOUT, env={**os.environ, "OMP_NUM_THREADS": "1"}
+        )
     print(f"lane {k}: started (log {log_path})", flush=True)
     return proc, log_path
 
@@ -421,8 +481,10 @@ def _say_when_a_lane_fails(procs: list[tuple[subprocess.Popen, Path]], poll_s: f
             if rc is not None and k not in said:
                 said.add(k)
                 if rc:
-                    print(f"lane {k}: failed (exit {rc}, log {log_path}); the study stops once this lane's unit is done",
-                          flush=True)  # fmt: skip
+                    print(
+                        f"lane {k}: failed (exit {rc}, log {log_path}); the study stops once this lane's unit is done",
+                        flush=True,
+                    )
         time.sleep(poll_s)
 
 
@@ -432,7 +494,9 @@ def _check_lanes(procs: list[tuple[subprocess.Popen, Path]], wait: bool) -> None
         rc = proc.wait() if wait else proc.poll()
         if rc:
             tail = log_path.read_text(errors="replace").strip().splitlines()[-5:]
-            raise UnilactError(f"study lane process failed (exit {rc}); its log {log_path} ends:\n  " + "\n  ".join(tail))
+            raise UnilactError(
+                f"study lane process failed (exit {rc}); its log {log_path} ends:\n  " + "\n  ".join(tail)
+            )
 
 
 def eval_command(run: Path, cfg: Config) -> list[str]:
@@ -440,8 +504,21 @@ def eval_command(run: Path, cfg: Config) -> list[str]:
     the same evaluation as in-process, as a subprocess."""
     preset = run / "eval-config.yaml"
     write_text_atomic(preset, dump_yaml(cfg))
-    return [sys.executable, "-m", "unilact.cli", "eval", "--policy", str(run / "finetune"), "--out", str(run / "eval"),
-            "--episodes", str(cfg.eval.comparison_episodes), "--preset", str(preset), "--quiet"]  # fmt: skip
+    return [
+        sys.executable,
+        "-m",
+        "unilact.cli",
+        "eval",
+        "--policy",
+        str(run / "finetune"),
+        "--out",
+        str(run / "eval"),
+        "--episodes",
+        str(cfg.eval.comparison_episodes),
+        "--preset",
+        str(preset),
+        "--quiet",
+    ]
 
 
 # ---------------------------------------------------------------- statistics -> study.json
@@ -449,18 +526,28 @@ def eval_command(run: Path, cfg: Config) -> list[str]:
 
 def variant_label(cfg: Config, v: str) -> str:
     total, ft = cfg.pretrain.steps + cfg.finetune.steps, cfg.finetune.steps
-    return {"unilact": "UniLACT (UniLARN latents)", "rgb": "RGB-only latents (Moto-style)",
-            "depth": "depth-only latents", "unified": "unified-only latents (UniSkill-style)",
-            "rgb+depth": "RGB + depth latents (alternating)", "none": f"no latent pretraining ({total:,} steps)",
-            "none-ft": f"no latent pretraining ({ft:,} steps)"}[v]  # fmt: skip
+    return {
+        "unilact": "UniLACT (UniLARN latents)",
+        "rgb": "RGB-only latents (Moto-style)",
+        "depth": "depth-only latents",
+        "unified": "unified-only latents (UniSkill-style)",
+        "rgb+depth": "RGB + depth latents (alternating)",
+        "none": f"no latent pretraining ({total:,} steps)",
+        "none-ft": f"no latent pretraining ({ft:,} steps)",
+    }[v]
 
 
 def _seed_row(cell: Cell, found: dict) -> dict:
     ev = found["eval"]
     episodes = sorted({t["episodes"] for t in ev["tasks"].values()})
-    return {"seed": cell.seed, "seen": ev["seen"], "unseen": ev["unseen"], "overall": ev["overall"],
-            "episodes_per_task": episodes[0] if len(episodes) == 1 else episodes,
-            "demos_per_task": found["record"].get("demos_per_task")}  # fmt: skip
+    return {
+        "seed": cell.seed,
+        "seen": ev["seen"],
+        "unseen": ev["unseen"],
+        "overall": ev["overall"],
+        "episodes_per_task": episodes[0] if len(episodes) == 1 else episodes,
+        "demos_per_task": found["record"].get("demos_per_task"),
+    }
 
 
 def summarize_study(cfg: Config, found: dict[Cell, dict]) -> dict:
@@ -474,17 +561,29 @@ def summarize_study(cfg: Config, found: dict[Cell, dict]) -> dict:
         budgets = {}
         for b in st.budgets:
             rows = [_seed_row(c, found[c]) for c in cells if (c.variant, c.budget) == (v, b) and c in found]
-            budgets[str(b)] = {"seeds": rows, "seeds_expected": st.seeds,
-                               "mean": {k: seed_interval([r[k] for r in rows]) for k in ("seen", "unseen", "overall")},
-                               "demos_per_task": rows[0]["demos_per_task"] if rows else None}  # fmt: skip
+            budgets[str(b)] = {
+                "seeds": rows,
+                "seeds_expected": st.seeds,
+                "mean": {k: seed_interval([r[k] for r in rows]) for k in ("seen", "unseen", "overall")},
+                "demos_per_task": rows[0]["demos_per_task"] if rows else None,
+            }
         variants[v] = {"label": variant_label(cfg, v), "lam_mode": STUDY_VARIANTS[v], "budgets": budgets}
     missing = [dataclasses.asdict(c) for c in cells if c not in found]
-    return {"complete": not missing, "cells_expected": len(cells), "cells_finished": len(cells) - len(missing),
-            "missing": missing, "units": "success fractions in [0, 1]; ci95 = [lo, hi]",
-            "variants": variants, "comparisons": comparisons(cfg, found), "per_task": per_task(cfg, found),
-            "seed_sigma": seed_sigma(cfg, found), "unseen_successes": task_successes(cfg, found),
-            "seen_successes": task_successes(cfg, found, seen=True),
-            "lam_seed": cfg.lam_train.seed, "protocol": _protocol(cfg)}  # fmt: skip
+    return {
+        "complete": not missing,
+        "cells_expected": len(cells),
+        "cells_finished": len(cells) - len(missing),
+        "missing": missing,
+        "units": "success fractions in [0, 1]; ci95 = [lo, hi]",
+        "variants": variants,
+        "comparisons": comparisons(cfg, found),
+        "per_task": per_task(cfg, found),
+        "seed_sigma": seed_sigma(cfg, found),
+        "unseen_successes": task_successes(cfg, found),
+        "seen_successes": task_successes(cfg, found, seen=True),
+        "lam_seed": cfg.lam_train.seed,
+        "protocol": _protocol(cfg),
+    }
 
 
 def _seed_results(cfg: Config, found: dict, v: str, b) -> list[dict]:
@@ -516,20 +615,37 @@ def comparisons(cfg: Config, found: dict) -> list[dict]:
             ra, rb = _seed_results(cfg, found, a, budget), _seed_results(cfg, found, b, budget)
             family = _family(cfg, found, budget)
             for split in SPLITS:
-                d = seed_difference(ra, rb, seen=split == "seen", n_boot=cfg.study.n_boot, seed=cfg.study.boot_seed,
-                                    family=family) if ra and rb else None  # fmt: skip
+                d = (
+                    seed_difference(
+                        ra, rb, seen=split == "seen", n_boot=cfg.study.n_boot, seed=cfg.study.boot_seed, family=family
+                    )
+                    if ra and rb
+                    else None
+                )
                 if ra and rb and d is None:
                     continue  # no task of this split
-                rows.append({"a": a, "b": b, "budget": str(budget), "split": split,
-                             "diff": None if d is None else d["diff"],
-                             "ci95": None if d is None else [d["lo"], d["hi"]],
-                             "differs": None if d is None else d["differs"], "seeds_a": len(ra), "seeds_b": len(rb),
-                             "method": None if d is None else d["method"], "df": None if d is None else d["df"],
-                             "pooled": None if d is None else d["pooled"], "mdd": None if d is None else d["mdd"],
-                             # at S seeds a side the Welch df of these σ, the interval's own when S_a = S_b
-                             "seeds_for_10_points": seeds_needed(d["sigma_a"], RESOLVED_MDD, sigma_b=d["sigma_b"])
-                             if d is not None and d["method"] == "t" and not d["pooled"] else None,
-                             "episodes_per_task": None if d is None else d["episodes_per_task"]})  # fmt: skip
+                rows.append(
+                    {
+                        "a": a,
+                        "b": b,
+                        "budget": str(budget),
+                        "split": split,
+                        "diff": None if d is None else d["diff"],
+                        "ci95": None if d is None else [d["lo"], d["hi"]],
+                        "differs": None if d is None else d["differs"],
+                        "seeds_a": len(ra),
+                        "seeds_b": len(rb),
+                        "method": None if d is None else d["method"],
+                        "df": None if d is None else d["df"],
+                        "pooled": None if d is None else d["pooled"],
+                        "mdd": None if d is None else d["mdd"],
+                        # at S seeds a side the Welch df of these σ, the interval's own when S_a = S_b
+                        "seeds_for_10_points": seeds_needed(d["sigma_a"], RESOLVED_MDD, sigma_b=d["sigma_b"])
+                        if d is not None and d["method"] == "t" and not d["pooled"]
+                        else None,
+                        "episodes_per_task": None if d is None else d["episodes_per_task"],
+                    }
+                )
     return rows
 
 
@@ -545,8 +661,9 @@ def per_task(cfg: Config, found: dict) -> dict:
                 continue
             tasks, family = {}, _family(cfg, found, budget)
             for t in ra[0]["tasks"]:
-                d = seed_difference(ra, rb, tasks=[t], n_boot=min(cfg.study.n_boot, 2000),
-                                    seed=cfg.study.boot_seed, family=family)  # fmt: skip
+                d = seed_difference(
+                    ra, rb, tasks=[t], n_boot=min(cfg.study.n_boot, 2000), seed=cfg.study.boot_seed, family=family
+                )
                 tasks[t] = {"diff": d["diff"], "ci95": [d["lo"], d["hi"]], "seen": ra[0]["tasks"][t]["seen"]}
             out.setdefault(f"{a} - {b}", {})[str(budget)] = tasks
     return out
@@ -566,10 +683,13 @@ def seed_sigma(cfg: Config, found: dict) -> dict:
             noise = [x for e in evals if (x := evaluation_std(e, seen=True)) is not None]
             sigma = float(np.std(seen, ddof=1)) if len(seen) >= 2 else None
             sigma_eval = float(np.sqrt(np.mean(np.square(noise)))) if noise else None
-            sigma_train = (float(np.sqrt(max(0.0, sigma**2 - (sigma_eval or 0.0) ** 2))) if sigma is not None
-                           else None)  # fmt: skip
-            out.setdefault(v, {})[str(b)] = {"seeds": len(seen), "sigma": sigma, "sigma_eval": sigma_eval,
-                                             "sigma_train": sigma_train}  # fmt: skip
+            sigma_train = float(np.sqrt(max(0.0, sigma**2 - (sigma_eval or 0.0) ** 2))) if sigma is not None else None
+            out.setdefault(v, {})[str(b)] = {
+                "seeds": len(seen),
+                "sigma": sigma,
+                "sigma_eval": sigma_eval,
+                "sigma_train": sigma_train,
+            }
     return {"alpha": 0.05, "power": 0.8, "episodes_per_task": st.episodes_per_task, "variants": out}
 
 
@@ -581,12 +701,20 @@ def _protocol(cfg: Config) -> dict:
     seen = [t for t in tasks if t in resolve_tasks(cfg.collect.seen_tasks)]
     demos = round(cfg.collect.demo_fraction * cfg.collect.episodes_per_task)
     held = held_out_count(demos, cfg.data.holdout)
-    return {"tasks": tasks, "seen_tasks": seen, "unseen_tasks": [t for t in tasks if t not in seen],
-            "pool_episodes_per_task": cfg.collect.episodes_per_task, "demos_per_seen_task": demos,
-            "held_out_demos_per_seen_task": held, "training_demos_per_seen_task": demos - held,
-            "eval_episodes_per_task": cfg.study.episodes_per_task, "eval_seed": cfg.eval.seed,
-            "seeds": cfg.study.seeds, "budgets": [str(b) for b in cfg.study.budgets],
-            "steps": {"lam": cfg.lam_train.steps, "pretrain": cfg.pretrain.steps, "finetune": cfg.finetune.steps}}  # fmt: skip
+    return {
+        "tasks": tasks,
+        "seen_tasks": seen,
+        "unseen_tasks": [t for t in tasks if t not in seen],
+        "pool_episodes_per_task": cfg.collect.episodes_per_task,
+        "demos_per_seen_task": demos,
+        "held_out_demos_per_seen_task": held,
+        "training_demos_per_seen_task": demos - held,
+        "eval_episodes_per_task": cfg.study.episodes_per_task,
+        "eval_seed": cfg.eval.seed,
+        "seeds": cfg.study.seeds,
+        "budgets": [str(b) for b in cfg.study.budgets],
+        "steps": {"lam": cfg.lam_train.steps, "pretrain": cfg.pretrain.steps, "finetune": cfg.finetune.steps},
+    }
 
 
 # ---------------------------------------------------------------- report.md and plots
@@ -663,14 +791,21 @@ def verdict(cfg: Config, summary: dict) -> str:
     no difference; a partial study says so first."""
     rows = [r for r in summary["comparisons"] if r["diff"] is not None]
     seeds = sorted({n for r in rows for n in (r["seeds_a"], r["seeds_b"])})
-    scale = (f"{_span(seeds) if seeds else cfg.study.seeds} policy seed{'' if seeds == [1] else 's'} per side × "
-             f"{cfg.study.episodes_per_task} episodes per task")  # fmt: skip
+    scale = (
+        f"{_span(seeds) if seeds else cfg.study.seeds} policy seed{'' if seeds == [1] else 's'} per side × "
+        f"{cfg.study.episodes_per_task} episodes per task"
+    )
     if _episodes_only(rows):
-        scale += ("; where no variant of the budget has a seed spread to pool (one seed each, or every seed at "
-                  "0% or 100%, as on tasks no policy solves), its interval covers evaluation noise only, not the "
-                  "spread between training seeds")  # fmt: skip
-    lead = "" if summary["complete"] else (f"Partial results ({summary['cells_finished']} of "
-                                            f"{summary['cells_expected']} cells), so provisional: ")  # fmt: skip
+        scale += (
+            "; where no variant of the budget has a seed spread to pool (one seed each, or every seed at "
+            "0% or 100%, as on tasks no policy solves), its interval covers evaluation noise only, not the "
+            "spread between training seeds"
+        )
+    lead = (
+        ""
+        if summary["complete"]
+        else (f"Partial results ({summary['cells_finished']} of {summary['cells_expected']} cells), so provisional: ")
+    )
     if not rows:
         return lead + "no comparison has results on both sides yet, so nothing can be concluded."
     subject = "unilact" if any(r["a"] == "unilact" for r in rows) else None
@@ -687,16 +822,20 @@ def verdict(cfg: Config, summary: dict) -> str:
             by_case.setdefault((r["split"], r["budget"]), []).append(r)
         merged: dict[tuple, list[str]] = {}  # the same variants on the same split: one item, its budgets joined
         for (split, budget), rs in by_case.items():
-            whom = (f"each of the other {len(others)} variants" if len(rs) > 1 and {r["b"] for r in rs} == others
-                    else _and([variant_label(cfg, r["b"]) for r in rs]))  # fmt: skip
+            whom = (
+                f"each of the other {len(others)} variants"
+                if len(rs) > 1 and {r["b"] for r in rs} == others
+                else _and([variant_label(cfg, r["b"]) for r in rs])
+            )
             diffs = list(dict.fromkeys(_difference(r) for r in rs))
             if len(diffs) == 1:
                 amount = f"{diffs[0]} points" + (" against each" if len(rs) > 1 else "")
             else:
                 amount = "; ".join(f"{_difference(r)} points against {variant_label(cfg, r['b'])}" for r in rs)
             merged.setdefault((whom, split), []).append(f"{_demos(budget)} ({amount})")
-        return f"{direction} " + "; ".join(f"{whom} on {split} tasks at " + " and at ".join(ats)
-                                           for (whom, split), ats in merged.items())  # fmt: skip
+        return f"{direction} " + "; ".join(
+            f"{whom} on {split} tasks at " + " and at ".join(ats) for (whom, split), ats in merged.items()
+        )
 
     better = [r for r in mine if r["differs"] and r["diff"] > 0]
     worse = [r for r in mine if r["differs"] and r["diff"] < 0]
@@ -706,15 +845,23 @@ def verdict(cfg: Config, summary: dict) -> str:
         how = "none of them resolved" if len(level) > 1 else "not resolved"
     else:
         how = f"{unresolved} of them not resolved" if unresolved else "each resolved"
-    how += (f" (an interval reaching ±{100 * RESOLVED_MDD:.0f} points or a detectable difference of "
-            f"{100 * RESOLVED_MDD:.0f} points or more: a difference that large is not ruled out)" if unresolved else
-            f" (within ±{100 * RESOLVED_MDD:.0f} points, a detectable difference under {100 * RESOLVED_MDD:.0f})")  # fmt: skip
+    how += (
+        f" (an interval reaching ±{100 * RESOLVED_MDD:.0f} points or a detectable difference of "
+        f"{100 * RESOLVED_MDD:.0f} points or more: a difference that large is not ruled out)"
+        if unresolved
+        else f" (within ±{100 * RESOLVED_MDD:.0f} points, a detectable difference under {100 * RESOLVED_MDD:.0f})"
+    )
     if not better and not worse:
-        return (f"{lead}{who} is not shown to differ from {against} at this scale ({scale}): every one of its "
-                f"{len(mine)} paired 95% intervals (seen and unseen tasks, every demo budget) contains 0, {how}.")  # fmt: skip
+        return (
+            f"{lead}{who} is not shown to differ from {against} at this scale ({scale}): every one of its "
+            f"{len(mine)} paired 95% intervals (seen and unseen tasks, every demo budget) contains 0, {how}."
+        )
     parts = ([clause("above", better)] if better else []) + ([clause("below", worse)] if worse else [])
-    tail = (f", and is not shown to differ in its other {len(level)} comparisons (intervals contain 0, {how})"
-            if level else "")  # fmt: skip
+    tail = (
+        f", and is not shown to differ in its other {len(level)} comparisons (intervals contain 0, {how})"
+        if level
+        else ""
+    )
     return f"{lead}{who} is {', and '.join(parts)}{tail} ({scale})."
 
 
@@ -722,8 +869,11 @@ def _episodes_only(comparisons: list[dict]) -> bool:
     """Whether a finished comparison fell back to the episodes: no variant of its budget with a seed
     spread to pool (one seed each, or every seed at 0% or 100%), so its interval covers
     evaluation noise only (`study_stats.COVERS["episodes"]`; rows without `method` predate it)."""
-    return any((r.get("method") or ("episodes" if r["seeds_a"] + r["seeds_b"] < 3 else "t")) == "episodes"
-               for r in comparisons if r["diff"] is not None)  # fmt: skip
+    return any(
+        (r.get("method") or ("episodes" if r["seeds_a"] + r["seeds_b"] < 3 else "t")) == "episodes"
+        for r in comparisons
+        if r["diff"] is not None
+    )
 
 
 def _span(ns: list[int]) -> str:
@@ -743,16 +893,25 @@ def study_markdown(cfg: Config, s: dict) -> str:
     status = "complete" if s["complete"] else f"PARTIAL: {s['cells_finished']} of {s['cells_expected']} cells"
     lines = [f"# Study: does depth-aware latent pretraining help? ({status})", ""]
     if not s["complete"]:
-        lines += [f"**Partial results: {len(s['missing'])} of {s['cells_expected']} (variant, budget, seed) cells are "
-                  "missing** (listed at the end); means, intervals and the verdict cover the finished cells only.", ""]  # fmt: skip
+        lines += [
+            f"**Partial results: {len(s['missing'])} of {s['cells_expected']} (variant, budget, seed) cells are "
+            "missing** (listed at the end); means, intervals and the verdict cover the finished cells only.",
+            "",
+        ]
     lines += [f"**Verdict.** {verdict(cfg, s)}", ""]
     lines += [f"- {line}" for line in budget_verdicts(cfg, s)] + [""]
     lines += _protocol_lines(cfg, s) + _success_lines(cfg, s) + _comparison_lines(cfg, s) + _sigma_lines(cfg, s)
     lines += _task_lines(cfg, s, seen=True) + _task_lines(cfg, s)
     lines += transfer_markdown(s.get("latent_transfer") or {}, {v: variant_label(cfg, v) for v in cfg.study.variants})
     lines += oracle_plan_markdown(s.get("oracle_plan") or {})
-    lines += ["## Plots", "", "![success vs demos per task](success_vs_demos.png)", "",
-              "![per-task paired differences](per_task.png)", ""]  # fmt: skip
+    lines += [
+        "## Plots",
+        "",
+        "![success vs demos per task](success_vs_demos.png)",
+        "",
+        "![per-task paired differences](per_task.png)",
+        "",
+    ]
     lines += _cost_lines(cfg, s) + _missing_lines(s)
     return "\n".join(lines) + "\n"
 
@@ -773,11 +932,18 @@ def budget_verdicts(cfg: Config, s: dict) -> list[str]:
             if r is None or r["diff"] is None:
                 missing.append(split)
                 continue
-            word = (("better" if r["diff"] > 0 else "worse") if r["differs"] else
-                    "no different" if _resolved(r) else "not resolved")  # fmt: skip
+            word = (
+                ("better" if r["diff"] > 0 else "worse")
+                if r["differs"]
+                else "no different"
+                if _resolved(r)
+                else "not resolved"
+            )
             lo, hi = r["ci95"]
             mdd = f"; MDD {100 * r['mdd']:.1f} points" if r.get("mdd") is not None and not r["differs"] else ""
-            parts.append(f"{word} on {split} tasks ({100 * r['diff']:+.1f} points [{100 * lo:+.1f}, {100 * hi:+.1f}]{mdd})")
+            parts.append(
+                f"{word} on {split} tasks ({100 * r['diff']:+.1f} points [{100 * lo:+.1f}, {100 * hi:+.1f}]{mdd})"
+            )
         head = f"At {_budget_label(s, budget)} demos per seen task, {variant_label(cfg, a)} against {variant_label(cfg, b)}"
         if not parts:
             out.append(f"{head}: not measured yet.")
@@ -799,11 +965,22 @@ def task_successes(cfg: Config, found: dict, seen: bool = False) -> dict:
 def _task_lines(cfg: Config, s: dict, seen: bool = False) -> list[str]:
     table = s.get("seen_successes" if seen else "unseen_successes") or {}
     tasks = list(dict.fromkeys(t for v in table.values() for b in v.values() for r in b.values() for t in r))
-    lines = (["## Seen tasks: successes per policy", "",
-              "Successes of the evaluation episodes on each task with action-labelled demos.", ""] if seen else
-             ["## Unseen tasks: successes per policy", "",
-              "Successes of the evaluation episodes on each task that had action-free video only (no policy "
-              "saw an action on it).", ""])  # fmt: skip
+    lines = (
+        [
+            "## Seen tasks: successes per policy",
+            "",
+            "Successes of the evaluation episodes on each task with action-labelled demos.",
+            "",
+        ]
+        if seen
+        else [
+            "## Unseen tasks: successes per policy",
+            "",
+            "Successes of the evaluation episodes on each task that had action-free video only (no policy "
+            "saw an action on it).",
+            "",
+        ]
+    )
     if not tasks:
         return [*lines, "No finished cell yet.", ""]
     lines += [f"| variant | demos per task | seed | {' | '.join(tasks)} |", "|---|---|---|" + "---|" * len(tasks)]
@@ -818,100 +995,132 @@ def _task_lines(cfg: Config, s: dict, seen: bool = False) -> list[str]:
 def _protocol_lines(cfg: Config, s: dict) -> list[str]:
     pr = s["protocol"]
     budgets = ", ".join(_budget_label(s, b) for b in pr["budgets"])
-    return ["## Protocol and scale", "",
-            f"- Dataset: the study's own, {pr['pool_episodes_per_task']} scripted-expert episodes of each of "
-            f"{len(pr['tasks'])} tasks ({cfg.collect.camera} camera, {cfg.collect.resolution} px RGB-D, cached at "
-            f"{cfg.data.resolution} px). Seen tasks ({', '.join(pr['seen_tasks']) or 'none'}): "
-            f"{pr['demos_per_seen_task']} action-labelled demos each, {pr['held_out_demos_per_seen_task']} of them held "
-            f"out of every stage ({cfg.data.holdout:.0%} of each task's demos and videos, split seed "
-            f"{cfg.data.split_seed}); unseen tasks ({', '.join(pr['unseen_tasks']) or 'none'}): action-free video only.",
-            f"- Demo budgets per seen task: {budgets} (`finetune.demos_per_task`): nested subsets of the training demos, "
-            "the same for every variant and seed; the held-out episodes never change. The demos a budget leaves out "
-            "are still non-held-out frames that stages 1–2 use as action-free video.",
-            f"- One LAM per latent mode, trained once ({pr['steps']['lam']:,} steps, seed {s['lam_seed']}, fixed for "
-            "every policy seed) on every non-held-out episode, video and demo frames, without actions.",
-            "- What the seeds cover: each policy seed draws its stage-2 and stage-3 training, and its evaluation "
-            "noise is inside its mean, so the intervals over seeds cover those. They do not cover the LAM or the "
-            "data: one LAM per mode and one draw of the collected episodes, held-out split and budget demos serve "
-            "every seed, so a LAM trained with another seed, or another demo draw, could move every seed of a "
-            "variant together.",
-            f"- Policy seeds 0–{cfg.study.seeds - 1} (stage-2 and stage-3 seeds). Pretrained variants: "
-            f"{pr['steps']['pretrain']:,} steps of latent pretraining (once per seed, whatever the budget) + "
-            f"{pr['steps']['finetune']:,} of fine-tuning; " + ", ".join(f"`{v}` = {variant_label(cfg, v)}"
-            for v in cfg.study.variants if STUDY_VARIANTS[v] is None) + " (fine-tuned from scratch).",
-            f"- Evaluation: {pr['eval_episodes_per_task']} episodes per task on layout seeds disjoint from collection "
-            f"(eval.seed {pr['eval_seed']}), the same layouts for every policy (paired), {cfg.eval.max_steps}-step "
-            "limit, success = the env's success flag. All settings: `config.yaml`; every cell's own in "
-            "`cells/<cell>/`.",
-            f"- {policy_head_line(dataclasses.asdict(cfg.policy))}", ""]  # fmt: skip
+    return [
+        "## Protocol and scale",
+        "",
+        f"- Dataset: the study's own, {pr['pool_episodes_per_task']} scripted-expert episodes of each of "
+        f"{len(pr['tasks'])} tasks ({cfg.collect.camera} camera, {cfg.collect.resolution} px RGB-D, cached at "
+        f"{cfg.data.resolution} px). Seen tasks ({', '.join(pr['seen_tasks']) or 'none'}): "
+        f"{pr['demos_per_seen_task']} action-labelled demos each, {pr['held_out_demos_per_seen_task']} of them held "
+        f"out of every stage ({cfg.data.holdout:.0%} of each task's demos and videos, split seed "
+        f"{cfg.data.split_seed}); unseen tasks ({', '.join(pr['unseen_tasks']) or 'none'}): action-free video only.",
+        f"- Demo budgets per seen task: {budgets} (`finetune.demos_per_task`): nested subsets of the training demos, "
+        "the same for every variant and seed; the held-out episodes never change. The demos a budget leaves out "
+        "are still non-held-out frames that stages 1–2 use as action-free video.",
+        f"- One LAM per latent mode, trained once ({pr['steps']['lam']:,} steps, seed {s['lam_seed']}, fixed for "
+        "every policy seed) on every non-held-out episode, video and demo frames, without actions.",
+        "- What the seeds cover: each policy seed draws its stage-2 and stage-3 training, and its evaluation "
+        "noise is inside its mean, so the intervals over seeds cover those. They do not cover the LAM or the "
+        "data: one LAM per mode and one draw of the collected episodes, held-out split and budget demos serve "
+        "every seed, so a LAM trained with another seed, or another demo draw, could move every seed of a "
+        "variant together.",
+        f"- Policy seeds 0–{cfg.study.seeds - 1} (stage-2 and stage-3 seeds). Pretrained variants: "
+        f"{pr['steps']['pretrain']:,} steps of latent pretraining (once per seed, whatever the budget) + "
+        f"{pr['steps']['finetune']:,} of fine-tuning; "
+        + ", ".join(f"`{v}` = {variant_label(cfg, v)}" for v in cfg.study.variants if STUDY_VARIANTS[v] is None)
+        + " (fine-tuned from scratch).",
+        f"- Evaluation: {pr['eval_episodes_per_task']} episodes per task on layout seeds disjoint from collection "
+        f"(eval.seed {pr['eval_seed']}), the same layouts for every policy (paired), {cfg.eval.max_steps}-step "
+        "limit, success = the env's success flag. All settings: `config.yaml`; every cell's own in "
+        "`cells/<cell>/`.",
+        f"- {policy_head_line(dataclasses.asdict(cfg.policy))}",
+        "",
+    ]
 
 
 def _success_lines(cfg: Config, s: dict) -> list[str]:
-    lines = ["## Success rates (%)", "",
-             "Mean over policy seeds of the mean over tasks; in brackets the 95% Student-t interval over seeds, "
-             "mean ± t(0.975, S−1) · sd / √S, cut to [0, 100] (at two or three seeds it can pass either end); "
-             "then each seed's own seen mean.", "",
-             "| variant | demos per task | seeds | seen | unseen | overall | seen per seed |",
-             "|---|---|---|---|---|---|---|"]  # fmt: skip
+    lines = [
+        "## Success rates (%)",
+        "",
+        "Mean over policy seeds of the mean over tasks; in brackets the 95% Student-t interval over seeds, "
+        "mean ± t(0.975, S−1) · sd / √S, cut to [0, 100] (at two or three seeds it can pass either end); "
+        "then each seed's own seen mean.",
+        "",
+        "| variant | demos per task | seeds | seen | unseen | overall | seen per seed |",
+        "|---|---|---|---|---|---|---|",
+    ]
     for entry in s["variants"].values():
         for b, cell in entry["budgets"].items():
             m = cell["mean"]
             per_seed = ", ".join(f"{_pct(r['seen'])} (s{r['seed']})" for r in cell["seeds"]) or "–"
-            lines.append(f"| {entry['label']} | {_budget_label(s, b)} | {len(cell['seeds'])} of {cell['seeds_expected']} "
-                         f"| {_interval(m['seen'], cut=True)} | {_interval(m['unseen'], cut=True)} "
-                         f"| {_interval(m['overall'], cut=True)} | {per_seed} |")  # fmt: skip
+            lines.append(
+                f"| {entry['label']} | {_budget_label(s, b)} | {len(cell['seeds'])} of {cell['seeds_expected']} "
+                f"| {_interval(m['seen'], cut=True)} | {_interval(m['unseen'], cut=True)} "
+                f"| {_interval(m['overall'], cut=True)} | {per_seed} |"
+            )
     return [*lines, ""]
 
 
 def _comparison_lines(cfg: Config, s: dict) -> list[str]:
-    lines = ["## Paired differences (percentage points)", "",
-             "a − b of the mean over tasks of the per-task success rate (each variant averaged over its seeds), "
-             "with its 95% interval over training seeds: Welch's t on the per-seed means (each seed's mean over the "
-             "same layout seeds, so the layouts' own difficulty cancels and each seed's evaluation noise is inside its "
-             "term), each side with its own seed variance (σ, next section) and the Welch–Satterthwaite degrees of "
-             "freedom (df); a variance pooled over the variants of a budget would assume they spread alike, and its "
-             "intervals lose their coverage when they do not (`experiments/study-intervals`). MDD: the smallest "
-             "true difference the same test finds 80% of the time at α = 0.05, at the interval's own σ and df "
-             "(δ · se, δ the noncentrality at which Student's t at that df reaches that power); then the seeds a "
-             "side at which the same σ would bring it to "
-             f"{100 * RESOLVED_MDD:.0f} points. An interval that contains 0 reads **no difference** where it lies "
-             f"within ±{100 * RESOLVED_MDD:.0f} points and its MDD is under {100 * RESOLVED_MDD:.0f}, and **not "
-             "resolved** otherwise: a difference that large is not ruled out.", "",
-             f"Coverage: {COVERS['t']}.", "",
-             "| a − b | demos per task | seen | unseen | df (seen) | MDD (seen) | seeds a side for a 10-point MDD |",
-             "|---|---|---|---|---|---|---|"]  # fmt: skip
+    lines = [
+        "## Paired differences (percentage points)",
+        "",
+        "a − b of the mean over tasks of the per-task success rate (each variant averaged over its seeds), "
+        "with its 95% interval over training seeds: Welch's t on the per-seed means (each seed's mean over the "
+        "same layout seeds, so the layouts' own difficulty cancels and each seed's evaluation noise is inside its "
+        "term), each side with its own seed variance (σ, next section) and the Welch–Satterthwaite degrees of "
+        "freedom (df); a variance pooled over the variants of a budget would assume they spread alike, and its "
+        "intervals lose their coverage when they do not (`experiments/study-intervals`). MDD: the smallest "
+        "true difference the same test finds 80% of the time at α = 0.05, at the interval's own σ and df "
+        "(δ · se, δ the noncentrality at which Student's t at that df reaches that power); then the seeds a "
+        "side at which the same σ would bring it to "
+        f"{100 * RESOLVED_MDD:.0f} points. An interval that contains 0 reads **no difference** where it lies "
+        f"within ±{100 * RESOLVED_MDD:.0f} points and its MDD is under {100 * RESOLVED_MDD:.0f}, and **not "
+        "resolved** otherwise: a difference that large is not ruled out.",
+        "",
+        f"Coverage: {COVERS['t']}.",
+        "",
+        "| a − b | demos per task | seen | unseen | df (seen) | MDD (seen) | seeds a side for a 10-point MDD |",
+        "|---|---|---|---|---|---|---|",
+    ]
     done = [r for r in s["comparisons"] if r["diff"] is not None]
     if any(r.get("pooled") for r in done):
         lines[4] = lines[4][:-1] + f"; rows marked σ pooled: {COVERS['pooled']}."
     if _episodes_only(s["comparisons"]):
-        lines[4] = (lines[4][:-1] + f"; where no variant of the budget has a seed spread (one seed each, or every "
-                    f"seed at 0% or 100%), {COVERS['episodes']} (the paired bootstrap over episodes, "
-                    f"{cfg.study.n_boot:,} replicates): that interval says nothing yet about another training seed.")  # fmt: skip
+        lines[4] = (
+            lines[4][:-1] + f"; where no variant of the budget has a seed spread (one seed each, or every "
+            f"seed at 0% or 100%), {COVERS['episodes']} (the paired bootstrap over episodes, "
+            f"{cfg.study.n_boot:,} replicates): that interval says nothing yet about another training seed."
+        )
     rows = {(r["a"], r["b"], r["budget"], r["split"]): r for r in s["comparisons"]}
     for a, b in _pairs(cfg):
         for budget in (str(x) for x in cfg.study.budgets):
-            cells = [_difference(rows[(a, b, budget, sp)]) if (a, b, budget, sp) in rows else "– (no task)" for sp in SPLITS]
+            cells = [
+                _difference(rows[(a, b, budget, sp)]) if (a, b, budget, sp) in rows else "– (no task)" for sp in SPLITS
+            ]
             seen = rows.get((a, b, budget, "seen")) or {}
-            power = [f"{seen['df']:.1f}" if seen.get("df") is not None else "–",
-                     _pct(seen.get("mdd")), str(seen.get("seeds_for_10_points") or "–")]  # fmt: skip
-            lines.append(f"| {variant_label(cfg, a)} − {variant_label(cfg, b)} | {_budget_label(s, budget)} | "
-                         f"{cells[0]} | {cells[1]} | {' | '.join(power)} |")  # fmt: skip
+            power = [
+                f"{seen['df']:.1f}" if seen.get("df") is not None else "–",
+                _pct(seen.get("mdd")),
+                str(seen.get("seeds_for_10_points") or "–"),
+            ]
+            lines.append(
+                f"| {variant_label(cfg, a)} − {variant_label(cfg, b)} | {_budget_label(s, budget)} | "
+                f"{cells[0]} | {cells[1]} | {' | '.join(power)} |"
+            )
     return [*lines, ""]
 
 
 def _sigma_lines(cfg: Config, s: dict) -> list[str]:
     sg = s["seed_sigma"]
-    lines = ["## Seed-to-seed variation", "",
-             "σ, the one seed-to-seed spread of this report: the std over a variant's seeds of its seen mean at one "
-             "demo budget (training seed and evaluation noise), each variant and budget its own; it is that side's σ "
-             "in the seen intervals and MDD above. σ_eval: evaluation noise alone, sqrt(Σ_t p_t(1 − p_t)/n) / K over "
-             f"the K seen tasks at n = {sg['episodes_per_task']} episodes (root mean square over the seeds); σ_train = "
-             "sqrt(max(0, σ² − σ_eval²)), the training-seed part.", "",
-             "| variant | demos per task | seeds | σ (points) | σ_eval | σ_train |", "|---|---|---|---|---|---|"]  # fmt: skip
+    lines = [
+        "## Seed-to-seed variation",
+        "",
+        "σ, the one seed-to-seed spread of this report: the std over a variant's seeds of its seen mean at one "
+        "demo budget (training seed and evaluation noise), each variant and budget its own; it is that side's σ "
+        "in the seen intervals and MDD above. σ_eval: evaluation noise alone, sqrt(Σ_t p_t(1 − p_t)/n) / K over "
+        f"the K seen tasks at n = {sg['episodes_per_task']} episodes (root mean square over the seeds); σ_train = "
+        "sqrt(max(0, σ² − σ_eval²)), the training-seed part.",
+        "",
+        "| variant | demos per task | seeds | σ (points) | σ_eval | σ_train |",
+        "|---|---|---|---|---|---|",
+    ]
     for v, budgets in sg["variants"].items():
         for b, row in budgets.items():
-            lines.append(f"| {variant_label(cfg, v)} | {_budget_label(s, b)} | {row['seeds']} | {_pct(row['sigma'])} | "
-                         f"{_pct(row['sigma_eval'])} | {_pct(row['sigma_train'])} |")  # fmt: skip
+            lines.append(
+                f"| {variant_label(cfg, v)} | {_budget_label(s, b)} | {row['seeds']} | {_pct(row['sigma'])} | "
+                f"{_pct(row['sigma_eval'])} | {_pct(row['sigma_train'])} |"
+            )
     return [*lines, ""]
 
 
@@ -943,17 +1152,31 @@ def _cost_lines(cfg: Config, s: dict) -> list[str]:
         kinds.setdefault(kind, [])
         (parts.setdefault(kind, []) if name in resumed else kinds[kind]).append(sec)
     total, busy = sum(seconds.values()), s.get("busy_wall_seconds")
-    where = (f"on {named[0]}" if named and not several else "on the CPUs named in the table" if several
-             else "(their CPU not recorded)")  # fmt: skip
+    where = (
+        f"on {named[0]}"
+        if named and not several
+        else "on the CPUs named in the table"
+        if several
+        else "(their CPU not recorded)"
+    )
     so_far = "" if s["complete"] else " so far"
-    clock = (f" On the clock the study has taken **{_duration(busy)}**{so_far} (the time during which at least one "
-             "stage ran: stages in other lanes, or an evaluation in the background, overlap, and the gaps "
-             "between runs of the study do not count)." if busy else "")  # fmt: skip
-    lines = ["## What it cost", "",
-             f"Wall time of the stages {where}: **{_duration(total)}** summed over the "
-             f"{len(seconds)} stages recorded (across runs of the study `stages.json` keeps each stage's last run, so "
-             f"a stage re-run by a later run, e.g. the LAMs needed again by unfinished cells, counts once).{clock}",
-             "", "| stage | runs | min per run | min in all |", "|---|---|---|---|"]  # fmt: skip
+    clock = (
+        f" On the clock the study has taken **{_duration(busy)}**{so_far} (the time during which at least one "
+        "stage ran: stages in other lanes, or an evaluation in the background, overlap, and the gaps "
+        "between runs of the study do not count)."
+        if busy
+        else ""
+    )
+    lines = [
+        "## What it cost",
+        "",
+        f"Wall time of the stages {where}: **{_duration(total)}** summed over the "
+        f"{len(seconds)} stages recorded (across runs of the study `stages.json` keeps each stage's last run, so "
+        f"a stage re-run by a later run, e.g. the LAMs needed again by unfinished cells, counts once).{clock}",
+        "",
+        "| stage | runs | min per run | min in all |",
+        "|---|---|---|---|",
+    ]
     for kind, secs in kinds.items():
         part = parts.get(kind, [])
         runs = f"{len(secs)}" + (f" (+{len(part)} resumed)" if part else "")
@@ -962,9 +1185,12 @@ def _cost_lines(cfg: Config, s: dict) -> list[str]:
     lines.append("")
     if resumed:
         n = len(resumed & set(seconds))
-        lines += [f"{n} {'stage was' if n == 1 else 'stages were'} stopped and resumed from checkpoints by a later run "
-                  "(`resumed` in the table): only that run's part of the time was recorded, so the sums undercount "
-                  "it and the per-run means leave it out.", ""]  # fmt: skip
+        lines += [
+            f"{n} {'stage was' if n == 1 else 'stages were'} stopped and resumed from checkpoints by a later run "
+            "(`resumed` in the table): only that run's part of the time was recorded, so the sums undercount "
+            "it and the per-run means leave it out.",
+            "",
+        ]
     if s["missing"] and kinds.get("eval") and not several:  # means over one CPU only
         mean = {k: float(np.mean(v)) for k, v in kinds.items() if v}
         unknown = sorted({m["variant"] for m in s["missing"] if f"finetune {m['variant']}" not in mean})
@@ -977,11 +1203,18 @@ def _cost_lines(cfg: Config, s: dict) -> list[str]:
             left, how = sum(max(t, mean["eval"]) for t in train), "with the evaluations in the background"
         else:
             left, how = sum(train) + mean["eval"] * len(train), "one stage at a time"
-        besides = (f", besides the {len(s['missing']) - len(counted)} cells of {', '.join(unknown)}, whose fine-tuning "
-                   "has no uninterrupted run timed yet" if unknown else "")  # fmt: skip
-        lines += [f"At these means the {len(counted)} missing cells need about {_duration(left)} more of "
-                  f"fine-tuning and evaluation, {how}{besides} (plus the pretraining they need; a new checkout also "
-                  "redoes the collection, LAMs and labels).", ""]  # fmt: skip
+        besides = (
+            f", besides the {len(s['missing']) - len(counted)} cells of {', '.join(unknown)}, whose fine-tuning "
+            "has no uninterrupted run timed yet"
+            if unknown
+            else ""
+        )
+        lines += [
+            f"At these means the {len(counted)} missing cells need about {_duration(left)} more of "
+            f"fine-tuning and evaluation, {how}{besides} (plus the pretraining they need; a new checkout also "
+            "redoes the collection, LAMs and labels).",
+            "",
+        ]
     return lines
 
 
@@ -1054,10 +1287,19 @@ def plot_per_task(cfg: Config, s: dict, path: Path) -> None:
             rows = s["per_task"][pair].get(budget, {})
             xs = [i + (k - (len(pairs) - 1) / 2) * 0.12 for i, t in enumerate(tasks) if t in rows]
             d = np.array([100 * rows[t]["diff"] for t in tasks if t in rows])
-            ci = np.array([[100 * rows[t]["ci95"][0], 100 * rows[t]["ci95"][1]] for t in tasks if t in rows]).reshape(-1, 2)
+            ci = np.array([[100 * rows[t]["ci95"][0], 100 * rows[t]["ci95"][1]] for t in tasks if t in rows]).reshape(
+                -1, 2
+            )
             a, b = pair.split(" - ")
-            ax.errorbar(xs, d, yerr=np.clip([d - ci[:, 0], ci[:, 1] - d], 0, None), fmt="o", ms=4, capsize=2,
-                        label=f"{variant_label(cfg, a)} − {variant_label(cfg, b)}")  # fmt: skip
+            ax.errorbar(
+                xs,
+                d,
+                yerr=np.clip([d - ci[:, 0], ci[:, 1] - d], 0, None),
+                fmt="o",
+                ms=4,
+                capsize=2,
+                label=f"{variant_label(cfg, a)} − {variant_label(cfg, b)}",
+            )
         ax.axhline(0, color="grey", linewidth=0.8)
         ax.axvline(len(s["protocol"]["seen_tasks"]) - 0.5, color="grey", linestyle=":", linewidth=0.8)
         ax.set_xticks(range(len(tasks)), [t.removesuffix("-v3") for t in tasks], rotation=30, ha="right", fontsize=7)

@@ -90,8 +90,11 @@ def _settings(cfg: DataConfig, src: EpisodeSource) -> dict:
 
 def build_cache(dataset: str | Path, out: str | Path | None, cfg: DataConfig, progress: bool = True) -> FrameCache:
     """Open `dataset`, reuse the cache at `out` when fresh, else (re)build it atomically."""
-    src = open_dataset(dataset, **({"rgb_key": cfg.rgb_key} if cfg.rgb_key else {}),
-                       **({"depth_key": cfg.depth_key} if cfg.depth_key else {}))  # fmt: skip
+    src = open_dataset(
+        dataset,
+        **({"rgb_key": cfg.rgb_key} if cfg.rgb_key else {}),
+        **({"depth_key": cfg.depth_key} if cfg.depth_key else {}),
+    )
     out = Path(out) if out is not None else default_cache_dir(dataset)
     recover_cache(out)
     settings = _settings(cfg, src)
@@ -122,9 +125,11 @@ def _refuse_to_drop_labels(out: Path, old: dict, new: dict) -> None:
     changed = {k: (old.get(k), v) for k, v in new.items() if old.get(k) != v and k != "version"}
     if sets and changed:
         diff = ", ".join(f"data.{k}={now!r} (the cache's: {was!r})" for k, (was, now) in changed.items())
-        raise DatasetError(f"{out}: holds the latent labels of {', '.join(sets)}, made at other data settings; "
-                           f"rebuilding it for {diff} would delete them. Use the cache's settings, or a copy of "
-                           "the dataset for these")  # fmt: skip
+        raise DatasetError(
+            f"{out}: holds the latent labels of {', '.join(sets)}, made at other data settings; "
+            f"rebuilding it for {diff} would delete them. Use the cache's settings, or a copy of "
+            "the dataset for these"
+        )
 
 
 def _write(src: EpisodeSource, tmp: Path, settings: dict, fingerprint: str, progress: bool) -> None:
@@ -167,8 +172,16 @@ def _write(src: EpisodeSource, tmp: Path, settings: dict, fingerprint: str, prog
             actions[start : start + t] = 0
         if states is not None and ep.states is not None:
             states[start : start + t] = ep.states
-        episodes.append({"start": start, "length": t, "role": ep.role, "task_name": ep.task,
-                         "instruction": ep.instruction, "has_actions": ep.actions is not None})  # fmt: skip
+        episodes.append(
+            {
+                "start": start,
+                "length": t,
+                "role": ep.role,
+                "task_name": ep.task,
+                "instruction": ep.instruction,
+                "has_actions": ep.actions is not None,
+            }
+        )
         start += t
         bar.update(t)
     bar.close()

@@ -38,7 +38,6 @@ _FRAME_NAME = re.compile(r"(.*?)(\d+)\.npz")
 _NPZ_ERRORS = (zipfile.BadZipFile, zlib.error, EOFError, ValueError, OSError, KeyError)
 
 
-
 def load_pickled_dict(path: Path, what: str) -> dict:
     """CALVIN's annotation files: a dict pickled inside a .npy. Unpickling runs code: open only
     datasets you trust."""
@@ -49,6 +48,7 @@ def load_pickled_dict(path: Path, what: str) -> dict:
     if not isinstance(table, dict):
         raise DatasetError(f"{path}: expected {what}, got {type(table).__name__}")
     return table
+
 
 class CalvinDataset(EpisodeSource):
     """Read access to one CALVIN split folder: the index eagerly, frames per episode.

@@ -162,8 +162,18 @@ def _features(src: EpisodeSource, first: Episode, info: dict) -> Features:
     _, h, w, _ = first.rgb.shape
     state_dim = 0 if first.states is None else first.states.shape[1]
     action_dim = 0 if first.actions is None else first.actions.shape[1]
-    return Features(camera, h, w, state_dim, action_dim, src.fps, rgb_format, depth=True,
-                    success=first.success is not None, depth_info=info)  # fmt: skip
+    return Features(
+        camera,
+        h,
+        w,
+        state_dim,
+        action_dim,
+        src.fps,
+        rgb_format,
+        depth=True,
+        success=first.success is not None,
+        depth_info=info,
+    )
 
 
 def _attr_dict(src: EpisodeSource, name: str) -> dict:

@@ -110,18 +110,30 @@ def ensure_features(
             out[start : start + len(f)] = f
         out.flush()
         del out
-    write_json_atomic(tmp / "set.json", {"modalities": modalities, "dtype": np.dtype(DTYPE).name,
-                                         "fingerprint": cache.manifest["source_fingerprint"],
-                                         "encoder_fingerprint": encoder_fingerprint(encoder_dir)})  # fmt: skip
+    write_json_atomic(
+        tmp / "set.json",
+        {
+            "modalities": modalities,
+            "dtype": np.dtype(DTYPE).name,
+            "fingerprint": cache.manifest["source_fingerprint"],
+            "encoder_fingerprint": encoder_fingerprint(encoder_dir),
+        },
+    )
     shutil.rmtree(root, ignore_errors=True)
     tmp.rename(root)  # the set appears complete or not at all
     log.info("frozen-encoder features of %d frames -> %s", n, root)
     return load_features(cache, encoder_dir, modalities)
 
 
-def shared_features(cache: FrameCache, encoder: torch.nn.Module, encoder_dir: str | Path, modalities,
-                    invalid_fill: float = 1.0, progress: bool = True,
-                    device: torch.device | None = None) -> dict[str, np.ndarray]:  # fmt: skip
+def shared_features(
+    cache: FrameCache,
+    encoder: torch.nn.Module,
+    encoder_dir: str | Path,
+    modalities,
+    invalid_fill: float = 1.0,
+    progress: bool = True,
+    device: torch.device | None = None,
+) -> dict[str, np.ndarray]:
     """`ensure_features` on rank 0 (on `device`) while the other ranks of a distributed run wait;
     then every rank opens the same memory-mapped set."""
     dist = torch.distributed.is_available() and torch.distributed.is_initialized()

@@ -49,7 +49,6 @@ _EPISODE_COLUMNS = (
 )
 
 
-
 def read_tasks(path: Path) -> dict[int, str]:
     """{task_index: task} of a v3.0 tasks.parquet, in either layout found in the wild: the task strings
     as the pandas index (the hub's; stored as a column named `task` or `__index_level_0__`) or as a
@@ -72,7 +71,6 @@ def read_tasks(path: Path) -> dict[int, str]:
         raise DatasetError(f"{path}: column {column!r} holds {kind}, not task strings")
     indices = table.column("task_index").to_pylist()
     return dict(zip(indices, table.column(column).to_pylist(), strict=True))
-
 
 
 SUPPORTED_VERSIONS = (CODEBASE_VERSION, *V21_VERSIONS)

@@ -14,8 +14,6 @@ STAT_QUANTILES = (0.01, 0.10, 0.50, 0.90, 0.99)
 SCALAR_FEATURES = ("next.success", "timestamp", "frame_index", "episode_index", "index", "task_index")
 
 
-
-
 def array_stats(x: np.ndarray) -> dict:
     """LeRobot's per-feature stats of (N, D) samples (float64 maths, lists out)."""
     x = np.asarray(x, np.float64)
@@ -81,4 +79,3 @@ def aggregate_stats(per_episode: list[dict]) -> dict:
             agg[qk] = (w * np.stack([e[qk] for e in s])).sum(0)
         out[key] = {k: v.tolist() for k, v in agg.items()}
     return out
-

@@ -56,8 +56,6 @@ def write_tasks(path: Path, tasks: list[str]) -> None:
         frame.to_parquet(tmp, engine="pyarrow")
 
 
-
-
 @dataclass
 class Features:
     """The camera and vector features of a dataset we write; 0 / False leaves a feature out."""
@@ -107,8 +105,13 @@ class Features:
             out["action"] = {"dtype": "float32", "shape": [self.action_dim], "names": None}
         if self.success:
             out["next.success"] = {"dtype": "bool", **scalar}
-        for name, dtype in (("timestamp", "float32"), ("frame_index", "int64"), ("episode_index", "int64"),
-                            ("index", "int64"), ("task_index", "int64")):  # fmt: skip
+        for name, dtype in (
+            ("timestamp", "float32"),
+            ("frame_index", "int64"),
+            ("episode_index", "int64"),
+            ("index", "int64"),
+            ("task_index", "int64"),
+        ):
             out[name] = {"dtype": dtype, **scalar}
         return out
 
@@ -257,4 +260,3 @@ class LeRobotWriter:
         rel = DATA_PATH.format(chunk_index=file_index // CHUNKS_SIZE, file_index=file_index % CHUNKS_SIZE)
         with atomic_path(self.root / rel) as tmp:
             pq.write_table(pa.concat_tables(tables), tmp)
-

@@ -83,8 +83,10 @@ def keep_tasks(cache: FrameCache, episodes: list[int], tasks: list[str] | None) 
     known = list(dict.fromkeys(e["task_name"] for e in cache.episodes))
     for t in tasks:
         if t not in known:
-            raise DatasetError(f"{cache.path}: finetune.tasks names {t!r}, which no episode has"
-                               f"{did_you_mean(t, known)}; the dataset's tasks: {', '.join(known)}")  # fmt: skip
+            raise DatasetError(
+                f"{cache.path}: finetune.tasks names {t!r}, which no episode has"
+                f"{did_you_mean(t, known)}; the dataset's tasks: {', '.join(known)}"
+            )
     return [i for i in episodes if cache.episodes[i]["task_name"] in tasks]
 
 
@@ -154,8 +156,17 @@ class PairWindows(_Windows):
     feat_<m> (2, L, F) for each modality in `features`.
     """
 
-    def __init__(self, cache: FrameCache, offset: int, roles=ROLES_ALL, episodes=None, shift: int = 0, seed: int = 0,
-                 invalid_fill: float = 1.0, features: dict | None = None):  # fmt: skip
+    def __init__(
+        self,
+        cache: FrameCache,
+        offset: int,
+        roles=ROLES_ALL,
+        episodes=None,
+        shift: int = 0,
+        seed: int = 0,
+        invalid_fill: float = 1.0,
+        features: dict | None = None,
+    ):
         super().__init__(cache, roles, episodes, shift, seed, features)
         if offset < 1:
             raise DatasetError(f"frame offset H={offset} must be >= 1")
@@ -203,8 +214,18 @@ class PolicyWindows(_Windows):
     actions); episode, t; feat_rgb (L, F) with RGB `features`.
     """
 
-    def __init__(self, cache: FrameCache, chunk: int, roles=ROLES_ALL, episodes=None, labels=(), shift: int = 0,
-                 seed: int = 0, features: dict | None = None, require_labels: bool = True):  # fmt: skip
+    def __init__(
+        self,
+        cache: FrameCache,
+        chunk: int,
+        roles=ROLES_ALL,
+        episodes=None,
+        labels=(),
+        shift: int = 0,
+        seed: int = 0,
+        features: dict | None = None,
+        require_labels: bool = True,
+    ):
         super().__init__(cache, roles, episodes, shift, seed, features)
         self.chunk = chunk
         self.label_names = list(labels)
@@ -214,8 +235,10 @@ class PolicyWindows(_Windows):
             if arr is None:
                 raise DatasetError(f"{cache.path}: no latent labels {name!r}; run `unilact label` first")
             self.labels[name] = arr
-        frames = [np.arange(cache.episodes[i]["start"], cache.episodes[i]["start"] + cache.episodes[i]["length"])
-                  for i in self.episode_ids]  # fmt: skip
+        frames = [
+            np.arange(cache.episodes[i]["start"], cache.episodes[i]["start"] + cache.episodes[i]["length"])
+            for i in self.episode_ids
+        ]
         index = np.concatenate(frames) if frames else np.zeros(0, np.int64)
         valid = np.ones(len(index), bool)
         for arr in self.labels.values():

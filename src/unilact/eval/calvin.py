@@ -79,51 +79,89 @@ STATE_KEYS = ("led", "lightbulb", "slider", "drawer", "red_block", "blue_block",
 # two tasks of one category (e.g. rotate and push are one category, the three lifts from the slider another).
 TASKS: tuple[str, ...] = (
     *(f"{verb}_{c}_block_{d}" for verb in ("rotate", "push") for c in COLOURS for d in _SIDES),
-    "move_slider_left", "move_slider_right", "open_drawer", "close_drawer",
+    "move_slider_left",
+    "move_slider_right",
+    "open_drawer",
+    "close_drawer",
     *(f"lift_{c}_block_{where}" for c in COLOURS for where in ("table", "slider", "drawer")),
-    "place_in_slider", "place_in_drawer", "stack_block", "unstack_block",
-    "turn_on_lightbulb", "turn_off_lightbulb", "turn_on_led", "turn_off_led", "push_into_drawer",
-)  # fmt: skip
+    "place_in_slider",
+    "place_in_drawer",
+    "stack_block",
+    "unstack_block",
+    "turn_on_lightbulb",
+    "turn_off_lightbulb",
+    "turn_on_led",
+    "turn_off_led",
+    "push_into_drawer",
+)
 CATEGORY: dict[str, int] = {
     **{t: 1 for t in TASKS if t.startswith(("rotate_", "push_")) and t != "push_into_drawer"},
-    "move_slider_left": 2, "move_slider_right": 2, "open_drawer": 3, "close_drawer": 3,
+    "move_slider_left": 2,
+    "move_slider_right": 2,
+    "open_drawer": 3,
+    "close_drawer": 3,
     **{f"lift_{c}_block_{w}": k for c in COLOURS for w, k in (("table", 4), ("slider", 5), ("drawer", 6))},
-    "place_in_slider": 7, "place_in_drawer": 7,
+    "place_in_slider": 7,
+    "place_in_drawer": 7,
     **{t: 8 for t in ("turn_on_lightbulb", "turn_off_lightbulb", "turn_on_led", "turn_off_led")},
-    "push_into_drawer": 9, "stack_block": 10, "unstack_block": 11,
-}  # fmt: skip
+    "push_into_drawer": 9,
+    "stack_block": 10,
+    "unstack_block": 11,
+}
 
 # The first instruction of each task in calvin's validation annotations (conf/annotations/
 # new_playtable_validation.yaml; the same sentence is ann[0] of validation/lang_annotations/embeddings.npy).
 INSTRUCTIONS: dict[str, str] = {
-    **{f"{verb}_{c}_block_{d}": f"{verb} the {c} block to the {d}" for verb in ("rotate", "push")
-       for c in COLOURS for d in _SIDES},
-    "move_slider_left": "slide the door to the left", "move_slider_right": "slide the door to the right",
-    "open_drawer": "open the drawer", "close_drawer": "close the drawer",
+    **{
+        f"{verb}_{c}_block_{d}": f"{verb} the {c} block to the {d}"
+        for verb in ("rotate", "push")
+        for c in COLOURS
+        for d in _SIDES
+    },
+    "move_slider_left": "slide the door to the left",
+    "move_slider_right": "slide the door to the right",
+    "open_drawer": "open the drawer",
+    "close_drawer": "close the drawer",
     **{f"lift_{c}_block_table": f"pick up the {c} block" for c in COLOURS},
     **{f"lift_{c}_block_slider": f"pick up the {c} block in the sliding cabinet" for c in COLOURS},
     **{f"lift_{c}_block_drawer": f"grasp the {c} block in the drawer" for c in COLOURS},
-    "place_in_slider": "put the block in the sliding cabinet", "place_in_drawer": "put the block in the drawer",
-    "push_into_drawer": "push the block into the drawer", "stack_block": "stack the blocks",
-    "unstack_block": "unstack the blocks", "turn_on_lightbulb": "turn on the light bulb",
-    "turn_off_lightbulb": "turn off the light bulb", "turn_on_led": "turn on the led light",
+    "place_in_slider": "put the block in the sliding cabinet",
+    "place_in_drawer": "put the block in the drawer",
+    "push_into_drawer": "push the block into the drawer",
+    "stack_block": "stack the blocks",
+    "unstack_block": "unstack the blocks",
+    "turn_on_lightbulb": "turn on the light bulb",
+    "turn_off_lightbulb": "turn off the light bulb",
+    "turn_on_led": "turn on the led light",
     "turn_off_led": "turn off the led light",
-}  # fmt: skip
+}
 
 # The oracle's success tests: calvin_env.envs.tasks.Tasks method + arguments per task, as calvin's
 # conf/callbacks/rollout/tasks/new_playtable_tasks.yaml defines them (used when no copy of that file is installed).
 ORACLE_TASKS: dict[str, list] = {
-    **{f"rotate_{c}_block_{d}": ["rotate_object", f"block_{c}", -60 if d == "right" else 60]
-       for c in COLOURS for d in _SIDES},
-    **{f"push_{c}_block_{d}": ["push_object", f"block_{c}", 0.1 if d == "right" else -0.1, 0]
-       for c in COLOURS for d in _SIDES},
+    **{
+        f"rotate_{c}_block_{d}": ["rotate_object", f"block_{c}", -60 if d == "right" else 60]
+        for c in COLOURS
+        for d in _SIDES
+    },
+    **{
+        f"push_{c}_block_{d}": ["push_object", f"block_{c}", 0.1 if d == "right" else -0.1, 0]
+        for c in COLOURS
+        for d in _SIDES
+    },
     "move_slider_left": ["move_door_rel", "base__slide", 0.15],
     "move_slider_right": ["move_door_rel", "base__slide", -0.15],
     "open_drawer": ["move_door_rel", "base__drawer", 0.12],
     "close_drawer": ["move_door_rel", "base__drawer", -0.12],
-    **{f"lift_{c}_block_{w}": ["lift_object", f"block_{c}", z, "table", link] for c in COLOURS
-       for w, z, link in (("table", 0.05, "base_link"), ("slider", 0.03, "plank_link"),
-                          ("drawer", 0.05, "drawer_link"))},
+    **{
+        f"lift_{c}_block_{w}": ["lift_object", f"block_{c}", z, "table", link]
+        for c in COLOURS
+        for w, z, link in (
+            ("table", 0.05, "base_link"),
+            ("slider", 0.03, "plank_link"),
+            ("drawer", 0.05, "drawer_link"),
+        )
+    },
     "place_in_slider": ["place_object", "table", "plank_link"],
     "place_in_drawer": ["place_object", "table", "drawer_link"],
     "stack_block": ["stack_objects"],
@@ -132,9 +170,15 @@ ORACLE_TASKS: dict[str, list] = {
     "turn_off_lightbulb": ["toggle_light", "lightbulb", 1, 0],
     "turn_on_led": ["toggle_light", "led", 0, 1],
     "turn_off_led": ["toggle_light", "led", 1, 0],
-    "push_into_drawer": ["push_object_into", [f"block_{c}" for c in COLOURS], "table", "base_link", "table",
-                         "drawer_link"],
-}  # fmt: skip
+    "push_into_drawer": [
+        "push_object_into",
+        [f"block_{c}" for c in COLOURS],
+        "table",
+        "base_link",
+        "table",
+        "drawer_link",
+    ],
+}
 
 
 def _rules() -> dict[str, list[tuple[dict, dict]]]:
@@ -155,23 +199,31 @@ def _rules() -> dict[str, list[tuple[dict, dict]]]:
         ]
         rules[f"lift_{b}_drawer"] = [({b: ("drawer",), "drawer": ("open",), **free}, {b: "grasped", "grasped": 1})]
         rules.setdefault("place_in_slider", []).extend(
-            ({b: ("grasped",), "slider": (side,), **held}, {b: f"slider_{side}", "grasped": 0}) for side in _SIDES)
+            ({b: ("grasped",), "slider": (side,), **held}, {b: f"slider_{side}", "grasped": 0}) for side in _SIDES
+        )
         rules.setdefault("place_in_drawer", []).append(
-            ({b: ("grasped",), "drawer": ("open",), **held}, {b: "drawer", "grasped": 0}))
+            ({b: ("grasped",), "drawer": ("open",), **held}, {b: "drawer", "grasped": 0})
+        )
         rules.setdefault("stack_block", []).extend(
             ({b: ("grasped",), o: ("table",), **held}, {b: "stacked_top", o: "stacked_bottom", "grasped": 0})
-            for o in others)
+            for o in others
+        )
         rules.setdefault("unstack_block", []).extend(
-            ({b: ("stacked_top",), o: ("stacked_bottom",), **free}, {b: "table", o: "table"}) for o in others)
+            ({b: ("stacked_top",), o: ("stacked_bottom",), **free}, {b: "table", o: "table"}) for o in others
+        )
         rules.setdefault("push_into_drawer", []).append(
-            ({b: ("table",), **{o: _SLIDER for o in others}, "drawer": ("open",), **free}, {b: "drawer"}))
-    for name, key, before, after in (("move_slider_left", "slider", "right", "left"),
-                                     ("move_slider_right", "slider", "left", "right"),
-                                     ("open_drawer", "drawer", "closed", "open"),
-                                     ("close_drawer", "drawer", "open", "closed"),
-                                     ("turn_on_lightbulb", "lightbulb", 0, 1),
-                                     ("turn_off_lightbulb", "lightbulb", 1, 0),
-                                     ("turn_on_led", "led", 0, 1), ("turn_off_led", "led", 1, 0)):  # fmt: skip
+            ({b: ("table",), **{o: _SLIDER for o in others}, "drawer": ("open",), **free}, {b: "drawer"})
+        )
+    for name, key, before, after in (
+        ("move_slider_left", "slider", "right", "left"),
+        ("move_slider_right", "slider", "left", "right"),
+        ("open_drawer", "drawer", "closed", "open"),
+        ("close_drawer", "drawer", "open", "closed"),
+        ("turn_on_lightbulb", "lightbulb", 0, 1),
+        ("turn_off_lightbulb", "lightbulb", 1, 0),
+        ("turn_on_led", "led", 0, 1),
+        ("turn_off_led", "led", 1, 0),
+    ):
         rules[name] = [({key: (before,), **free}, {key: after})]
     assert set(rules) == set(TASKS) == set(CATEGORY) == set(INSTRUCTIONS) == set(ORACLE_TASKS)
     return rules
@@ -200,8 +252,14 @@ def valid_chain(state: Mapping, chain: Sequence[str]) -> bool:
 def initial_states() -> list[dict]:
     """calvin's 192 symbolic start states, in its order: nothing grasped, 1-2 blocks on the table, the
     others in the sliding cabinet (at most one per side)."""
-    values = {"led": (0, 1), "lightbulb": (0, 1), "slider": _SIDES, "drawer": ("closed", "open"),
-              **{f"{c}_block": ("table", *_SLIDER) for c in COLOURS}, "grasped": (0,)}  # fmt: skip
+    values = {
+        "led": (0, 1),
+        "lightbulb": (0, 1),
+        "slider": _SIDES,
+        "drawer": ("closed", "open"),
+        **{f"{c}_block": ("table", *_SLIDER) for c in COLOURS},
+        "grasped": (0,),
+    }
     out = []
     for combo in itertools.product(*(values[k] for k in STATE_KEYS)):
         blocks = combo[4:7]
@@ -266,11 +324,28 @@ def calvin_sequences(num_chains: int = NUM_CHAINS, seed: int = 0) -> list[tuple[
 
 # ---------------------------------------------------------------- symbolic state -> simulator state
 
-_ROBOT_START = (0.02586889, -0.2313129, 0.5712808, 3.09045411, -0.02908596, 1.50013585, 0.07999963,
-                -1.21779124, 1.03987629, 2.11978254, -2.34205014, -0.87015899, 1.64119093, 0.55344928, 1.0)  # fmt: skip
+_ROBOT_START = (
+    0.02586889,
+    -0.2313129,
+    0.5712808,
+    3.09045411,
+    -0.02908596,
+    1.50013585,
+    0.07999963,
+    -1.21779124,
+    1.03987629,
+    2.11978254,
+    -2.34205014,
+    -0.87015899,
+    1.64119093,
+    0.55344928,
+    1.0,
+)
 _BLOCK_TABLE = ((5.00000896e-02, -1.20000177e-01, 4.59990009e-01), (2.29995412e-01, -1.19995140e-01, 4.59990010e-01))
-_BLOCK_SLIDER = {"slider_left": (-2.40851662e-01, 9.24044687e-02, 4.60990009e-01),
-                 "slider_right": (7.03416330e-02, 9.24044687e-02, 4.60990009e-01)}  # fmt: skip
+_BLOCK_SLIDER = {
+    "slider_left": (-2.40851662e-01, 9.24044687e-02, 4.60990009e-01),
+    "slider_right": (7.03416330e-02, 9.24044687e-02, 4.60990009e-01),
+}
 _YAW_RANGE = (math.pi / 2 - math.pi / 8, math.pi / 2 + math.pi / 8)
 
 
@@ -339,9 +414,11 @@ def split_dir(dataset_dir: str | Path) -> Path:
     for cand in (root / "validation", root):
         if (cand / ".hydra" / "merged_config.yaml").is_file():
             return cand
-    raise DatasetError(f"{root}: neither it nor {root / 'validation'} holds .hydra/merged_config.yaml "
-                       "(the environment config calvin_env's get_env reads); pass the CALVIN dataset root, "
-                       "e.g. task_ABC_D")  # fmt: skip
+    raise DatasetError(
+        f"{root}: neither it nor {root / 'validation'} holds .hydra/merged_config.yaml "
+        "(the environment config calvin_env's get_env reads); pass the CALVIN dataset root, "
+        "e.g. task_ABC_D"
+    )
 
 
 def make_env(dataset_dir: str | Path) -> CalvinEnv:
@@ -388,8 +465,14 @@ def load_instructions(dataset_dir: str | Path | None) -> dict[str, str]:
     if dataset_dir is None:
         return out
     root = Path(dataset_dir)
-    path = next((p for p in (root / "validation/lang_annotations/embeddings.npy",
-                             root / "lang_annotations/embeddings.npy") if p.is_file()), None)  # fmt: skip
+    path = next(
+        (
+            p
+            for p in (root / "validation/lang_annotations/embeddings.npy", root / "lang_annotations/embeddings.npy")
+            if p.is_file()
+        ),
+        None,
+    )
     if path is None:
         return out
     table = load_pickled_dict(path, "a pickled dict task -> {emb, ann}")
@@ -459,8 +542,15 @@ def _chunk(actions) -> np.ndarray:
     return a
 
 
-def rollout(env: CalvinEnv, oracle: TaskOracle, policy, task: str, instruction: str, ep_len: int = EP_LEN,
-            execute: int | None = None) -> tuple[bool, int]:  # fmt: skip
+def rollout(
+    env: CalvinEnv,
+    oracle: TaskOracle,
+    policy,
+    task: str,
+    instruction: str,
+    ep_len: int = EP_LEN,
+    execute: int | None = None,
+) -> tuple[bool, int]:
     """One subtask from the env's current state -> (solved, env steps taken). The policy is reset, then
     re-plans from the current static frame every `execute` steps (None: its whole chunk)."""
     obs = env.get_obs()
@@ -479,9 +569,16 @@ def rollout(env: CalvinEnv, oracle: TaskOracle, policy, task: str, instruction: 
     return False, steps
 
 
-def run_chain(env: CalvinEnv, oracle: TaskOracle, policy, state: Mapping, chain: Sequence[str],
-              instructions: Mapping[str, str], ep_len: int = EP_LEN,
-              execute: int | None = None) -> tuple[int, list[int]]:  # fmt: skip
+def run_chain(
+    env: CalvinEnv,
+    oracle: TaskOracle,
+    policy,
+    state: Mapping,
+    chain: Sequence[str],
+    instructions: Mapping[str, str],
+    ep_len: int = EP_LEN,
+    execute: int | None = None,
+) -> tuple[int, list[int]]:
     """One chain: reset the env to the start state once, run the subtasks until the first failure
     -> (number solved, env steps of each attempted subtask)."""
     robot_obs, scene_obs = initial_env_state(state)
@@ -502,8 +599,10 @@ def _read_progress(path: Path, header: dict, chains: list) -> dict[int, dict]:
     """Finished chains recorded in chains.jsonl by an earlier run of the same configuration."""
     first, rows = read_progress(path)
     if first != header:
-        raise UnilactError(f"{path}: progress of another configuration ({first}); this run is {header}. "
-                           "Pass resume=False to start over, or choose another output directory")  # fmt: skip
+        raise UnilactError(
+            f"{path}: progress of another configuration ({first}); this run is {header}. "
+            "Pass resume=False to start over, or choose another output directory"
+        )
     done = {}
     for k, row in rows:
         i = row.get("chain")
@@ -562,15 +661,20 @@ def write_results_md(out: Path, res: dict) -> Path:
     replan = f"every {res['execute']} steps" if res["execute"] else "after each whole action chunk"
     where = "A given environment" if res["dataset"] is None else f"Dataset `{Path(res['dataset']).name}`"
     lines = [
-        "# CALVIN long-horizon evaluation", "",
+        "# CALVIN long-horizon evaluation",
+        "",
         f"{where}, label `{res['label']}`: {n} chains of {CHAIN_LEN} subtasks ({which}), "
-        f"at most {res['ep_len']} steps per subtask, re-planning {replan}.", "",
-        "| tasks in a row | 1 | 2 | 3 | 4 | 5 | Avg. Len |", "|---|---|---|---|---|---|---|",
+        f"at most {res['ep_len']} steps per subtask, re-planning {replan}.",
+        "",
+        "| tasks in a row | 1 | 2 | 3 | 4 | 5 | Avg. Len |",
+        "|---|---|---|---|---|---|---|",
         "| success rate | " + " | ".join(f"{100 * sr[i]:.1f}%" for i in range(1, 6)) + f" | {res['avg_seq_len']:.3f} |",
         "",
-        f"Avg. Len standard error: {se:.3f}. Paper (CALVIN ABC→D, 1000 chains): UniLACT 2.86, Moto 2.60.", "",
-        "| task | success | total | rate |", "|---|---|---|---|",
-    ]  # fmt: skip
+        f"Avg. Len standard error: {se:.3f}. Paper (CALVIN ABC→D, 1000 chains): UniLACT 2.86, Moto 2.60.",
+        "",
+        "| task | success | total | rate |",
+        "|---|---|---|---|",
+    ]
     for task, v in sorted(res["task_info"].items(), key=lambda kv: -kv[1]["success"] / kv[1]["total"]):
         lines.append(f"| {task} | {v['success']} | {v['total']} | {100 * v['success'] / v['total']:.1f}% |")
     path = out / "results.md"
@@ -630,8 +734,15 @@ def evaluate_calvin(
 
     out.mkdir(parents=True, exist_ok=True)
     progress_path = out / CHAINS_FILE
-    header = {"protocol": PROTOCOL, "num_chains": num_chains, "ep_len": ep_len, "execute": execute, "seed": seed,
-              "label": label, "policy": _fingerprint(policy)}  # fmt: skip
+    header = {
+        "protocol": PROTOCOL,
+        "num_chains": num_chains,
+        "ep_len": ep_len,
+        "execute": execute,
+        "seed": seed,
+        "label": label,
+        "policy": _fingerprint(policy),
+    }
     done = _read_progress(progress_path, header, chains) if resume and progress_path.exists() else {}
     if done:
         log.info("%s: resuming, %d of %d chains already done", progress_path, len(done), num_chains)
@@ -663,10 +774,23 @@ def evaluate_calvin(
     results = [done[i]["result"] for i in range(num_chains)]
     data = chain_metrics(results, [c for _, c in chains])
     write_results(out, label, data)
-    res = {**data, "results": results, "sequences": [list(c) for _, c in chains], "num_chains": num_chains,
-           "ep_len": ep_len, "execute": execute, "seed": seed, "label": label,
-           "dataset": None if dataset_dir is None else str(dataset_dir), "seconds": time.time() - t0}  # fmt: skip
+    res = {
+        **data,
+        "results": results,
+        "sequences": [list(c) for _, c in chains],
+        "num_chains": num_chains,
+        "ep_len": ep_len,
+        "execute": execute,
+        "seed": seed,
+        "label": label,
+        "dataset": None if dataset_dir is None else str(dataset_dir),
+        "seconds": time.time() - t0,
+    }
     write_results_md(out, res)
-    log.info("CALVIN: Avg. Len %.3f over %d chains; %s", data["avg_seq_len"], num_chains,
-             " ".join(f"{k}/5 {100 * v:.1f}%" for k, v in data["chain_sr"].items()))  # fmt: skip
+    log.info(
+        "CALVIN: Avg. Len %.3f over %d chains; %s",
+        data["avg_seq_len"],
+        num_chains,
+        " ".join(f"{k}/5 {100 * v:.1f}%" for k, v in data["chain_sr"].items()),
+    )
     return res

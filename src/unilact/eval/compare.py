@@ -67,8 +67,10 @@ def load_result(path: str | Path) -> dict:
         raise UnilactError(f"{file}: field 'tasks' is missing or empty; is this an `unilact eval` result?")
     for name, t in tasks.items():
         if not isinstance(t, dict) or not isinstance(t.get("per_episode"), list) or "seen" not in t:
-            raise UnilactError(f"{file}: tasks.{name} has no 'per_episode' list or 'seen' flag; "
-                               "it cannot be paired (re-run `unilact eval`)")  # fmt: skip
+            raise UnilactError(
+                f"{file}: tasks.{name} has no 'per_episode' list or 'seen' flag; "
+                "it cannot be paired (re-run `unilact eval`)"
+            )
     return {**result, "file": str(file)}  # what a refusal names (`paired.check_comparable`)
 
 
@@ -113,8 +115,11 @@ def load_groups(specs: list[str], tasks: list[str] | None = None) -> tuple[dict[
 
 def _check_paired(groups: dict[str, list[dict]], files: dict[str, list[str]], across: tuple[str, ...] = ()) -> None:
     """Every two results of the call comparable (`paired.check_comparable`) and paired (`aligned_outcomes`)."""
-    named = [{**r, "file": f"{f} ({name})"} for name, results in groups.items()
-             for r, f in zip(results, files[name], strict=True)]  # fmt: skip
+    named = [
+        {**r, "file": f"{f} ({name})"}
+        for name, results in groups.items()
+        for r, f in zip(results, files[name], strict=True)
+    ]
     settings = tuple(k for k in across if k in COMPARED_SETTINGS)
     for a, b in itertools.combinations(named, 2):
         try:
@@ -124,8 +129,13 @@ def _check_paired(groups: dict[str, list[dict]], files: dict[str, list[str]], ac
             raise UnilactError(f"compare: {e}") from None
 
 
-def compare_results(groups: dict[str, list[dict]], files: dict[str, list[str]] | None = None,
-                    n_boot: int = 10_000, seed: int = 0, across: tuple[str, ...] = ()) -> dict:  # fmt: skip
+def compare_results(
+    groups: dict[str, list[dict]],
+    files: dict[str, list[str]] | None = None,
+    n_boot: int = 10_000,
+    seed: int = 0,
+    across: tuple[str, ...] = (),
+) -> dict:
     """The comparison's summary (units: success fractions in [0, 1]; ci95 = [lo, hi]). `across`:
     evaluation settings the results differ in on purpose (e.g. `camera`; `paired.check_same_settings`)."""
     files = files or {n: [f"{n}[{i}]" for i in range(len(rs))] for n, rs in groups.items()}
@@ -143,19 +153,42 @@ def compare_results(groups: dict[str, list[dict]], files: dict[str, list[str]] |
             "per_seed": per_seed,
             "per_task": {t: float(np.mean([s[t] for s in per_seed])) for t in tasks},
             "episodes_per_task": sorted({int(r["tasks"][t]["episodes"]) for r in results for t in tasks}),
-            "heads": list(dict.fromkeys(policy_head_line(r["policy"]["head"]) for r in results
-                                        if (r.get("policy") or {}).get("head") is not None)),  # fmt: skip
+            "heads": list(
+                dict.fromkeys(
+                    policy_head_line(r["policy"]["head"])
+                    for r in results
+                    if (r.get("policy") or {}).get("head") is not None
+                )
+            ),
             **{split: seed_interval([r.get(split) for r in results]) for split in SPLITS},
         }
     pairs, family = [], list(groups.values())  # the seed variance is pooled over every variant of the call
     for a, b in itertools.combinations(groups, 2):
         for split in SPLITS:
-            d = seed_difference(groups[a], groups[b], seen=split == "seen", n_boot=n_boot, seed=seed,
-                                across=settings_across, family=family)  # fmt: skip
+            d = seed_difference(
+                groups[a],
+                groups[b],
+                seen=split == "seen",
+                n_boot=n_boot,
+                seed=seed,
+                across=settings_across,
+                family=family,
+            )
             if d is not None:
-                pairs.append({"a": a, "b": b, "split": split, "diff": d["diff"], "ci95": [d["lo"], d["hi"]],
-                              "differs": d["differs"], "seeds_a": d["seeds_a"], "seeds_b": d["seeds_b"],
-                              "method": d["method"], "df": d["df"]})  # fmt: skip
+                pairs.append(
+                    {
+                        "a": a,
+                        "b": b,
+                        "split": split,
+                        "diff": d["diff"],
+                        "ci95": [d["lo"], d["hi"]],
+                        "differs": d["differs"],
+                        "seeds_a": d["seeds_a"],
+                        "seeds_b": d["seeds_b"],
+                        "method": d["method"],
+                        "df": d["df"],
+                    }
+                )
     sigma, dof = pooled_seed_std([[r.get("seen") for r in rs] for rs in groups.values()])
     noise = [x for rs in groups.values() for r in rs if (x := evaluation_std(r, seen=True)) is not None]
     sigma_eval = float(np.sqrt(np.mean(np.square(noise)))) if noise else None
@@ -171,10 +204,27 @@ def compare_results(groups: dict[str, list[dict]], files: dict[str, list[str]] |
     if sigma is not None:
         used = max(sigma, sigma_eval or 0.0)
         spread.update(mdd=detectable_difference(used, seeds), seeds_for_10_points=seeds_needed(used, 0.10))
-    values = {k: sorted({repr((r.get("settings") or {}).get(k) if k in COMPARED_SETTINGS else provenance_field(r, k))
-                         for rs in groups.values() for r in rs}) for k in across}  # fmt: skip
-    return {"units": "success fractions in [0, 1]; ci95 = [lo, hi]", "tasks": tasks, "seen": seen, "across": values,
-            "variants": variants, "pairs": pairs, "seed_spread": spread, "n_boot": n_boot, "boot_seed": seed}  # fmt: skip
+    values = {
+        k: sorted(
+            {
+                repr((r.get("settings") or {}).get(k) if k in COMPARED_SETTINGS else provenance_field(r, k))
+                for rs in groups.values()
+                for r in rs
+            }
+        )
+        for k in across
+    }
+    return {
+        "units": "success fractions in [0, 1]; ci95 = [lo, hi]",
+        "tasks": tasks,
+        "seen": seen,
+        "across": values,
+        "variants": variants,
+        "pairs": pairs,
+        "seed_spread": spread,
+        "n_boot": n_boot,
+        "boot_seed": seed,
+    }
 
 
 def head_lines(s: dict) -> list[str]:
@@ -183,11 +233,15 @@ def head_lines(s: dict) -> list[str]:
     heads = {name: v.get("heads") or [] for name, v in s["variants"].items()}
     distinct = list(dict.fromkeys(h for hs in heads.values() for h in hs))
     if not distinct:
-        return ["Policy head: not recorded in these eval.json files (written before evaluations recorded their policy)."]
+        return [
+            "Policy head: not recorded in these eval.json files (written before evaluations recorded their policy)."
+        ]
     if len(distinct) == 1 and all(heads.values()):
         return [distinct[0]]
-    return [f"- {name}: {'; '.join(hs) if hs else 'policy head not recorded (an older eval.json)'}"
-            for name, hs in heads.items()]
+    return [
+        f"- {name}: {'; '.join(hs) if hs else 'policy head not recorded (an older eval.json)'}"
+        for name, hs in heads.items()
+    ]
 
 
 def interval_coverage(pairs: list[dict]) -> str:
@@ -198,8 +252,10 @@ def interval_coverage(pairs: list[dict]) -> str:
         return f"Coverage: {COVERS['t']}."
     if methods == {"episodes"}:
         return f"Coverage: {COVERS['episodes']} (one trained policy a side)."
-    return (f"Coverage: {COVERS['t']}; where both sides have one seed and no variant has two, {COVERS['episodes']} "
-            "(those rows' seeds read 1 vs 1).")  # fmt: skip
+    return (
+        f"Coverage: {COVERS['t']}; where both sides have one seed and no variant has two, {COVERS['episodes']} "
+        "(those rows' seeds read 1 vs 1)."
+    )
 
 
 def _mean(m: dict) -> str:
@@ -217,12 +273,18 @@ def compare_markdown(s: dict) -> str:
     unseen_tasks = [t for t in s["tasks"] if not s["seen"][t]]
     order = seen_tasks + unseen_tasks
     splits = [sp for sp, ts in zip(SPLITS, (seen_tasks, unseen_tasks), strict=True) if ts]
-    lines = ["# Comparison of evaluated policies (`unilact compare`)", "",
-             "Success in %, each variant's per-task rate averaged over its seeds; every result ran the same "
-             "layout seeds (paired).", "",
-             "| variant | seeds | " + " | ".join(_short(t) + ("" if s["seen"][t] else " (unseen)") for t in order)
-             + "".join(f" | {sp}" for sp in splits) + " |",
-             "|---" * (len(order) + 2 + len(splits)) + "|"]  # fmt: skip
+    lines = [
+        "# Comparison of evaluated policies (`unilact compare`)",
+        "",
+        "Success in %, each variant's per-task rate averaged over its seeds; every result ran the same "
+        "layout seeds (paired).",
+        "",
+        "| variant | seeds | "
+        + " | ".join(_short(t) + ("" if s["seen"][t] else " (unseen)") for t in order)
+        + "".join(f" | {sp}" for sp in splits)
+        + " |",
+        "|---" * (len(order) + 2 + len(splits)) + "|",
+    ]
     for name, v in s["variants"].items():
         cells = [f"{100 * v['per_task'][t]:.0f}" for t in order]
         lines.append(
@@ -231,20 +293,33 @@ def compare_markdown(s: dict) -> str:
     lines += ["", *head_lines(s)]
     for key, values in (s.get("across") or {}).items():
         field = f"settings.{key}" if key in COMPARED_SETTINGS else key
-        lines += ["", f"Compared across {field} ({', '.join(values)}): the results were evaluated with "
-                  "different values of it on purpose, so each difference includes that change."]  # fmt: skip
+        lines += [
+            "",
+            f"Compared across {field} ({', '.join(values)}): the results were evaluated with "
+            "different values of it on purpose, so each difference includes that change.",
+        ]
     eps = sorted({e for v in s["variants"].values() for e in v["episodes_per_task"]})
-    lines += ["", f"Episodes per task: {', '.join(map(str, eps))}. {' / '.join(splits).capitalize()}: mean over "
-              "seeds with its Student-t 95% interval (none with one seed; cut at 0 and 100).", ""]  # fmt: skip
+    lines += [
+        "",
+        f"Episodes per task: {', '.join(map(str, eps))}. {' / '.join(splits).capitalize()}: mean over "
+        "seeds with its Student-t 95% interval (none with one seed; cut at 0 and 100).",
+        "",
+    ]
     if s["pairs"]:
-        lines += ["## Paired differences", "",
-                  "Points, a − b, with a 95% interval: over training seeds, Student t on the per-seed means with "
-                  "the seed variance pooled over every variant above that has two seeds or more (each seed's "
-                  "evaluation noise inside its term; df = Σ (seeds − 1) over those variants, the same for every "
-                  "row; equal seed variance across the variants assumed), or, when no variant has two seeds, the "
-                  f"paired bootstrap over episodes ({s['n_boot']:,} replicates).", "",
-                  f"{interval_coverage(s['pairs'])}", "",
-                  "| a − b | split | seeds | difference |", "|---|---|---|---|"]  # fmt: skip
+        lines += [
+            "## Paired differences",
+            "",
+            "Points, a − b, with a 95% interval: over training seeds, Student t on the per-seed means with "
+            "the seed variance pooled over every variant above that has two seeds or more (each seed's "
+            "evaluation noise inside its term; df = Σ (seeds − 1) over those variants, the same for every "
+            "row; equal seed variance across the variants assumed), or, when no variant has two seeds, the "
+            f"paired bootstrap over episodes ({s['n_boot']:,} replicates).",
+            "",
+            f"{interval_coverage(s['pairs'])}",
+            "",
+            "| a − b | split | seeds | difference |",
+            "|---|---|---|---|",
+        ]
         for p in s["pairs"]:
             lo, hi = p["ci95"]
             text = f"{100 * p['diff']:+.1f} [{100 * lo:+.1f}, {100 * hi:+.1f}]" + (
@@ -255,17 +330,24 @@ def compare_markdown(s: dict) -> str:
     sp = s["seed_spread"]
     lines += ["## Seed spread", ""]
     if sp["sigma"] is None:
-        lines.append("No variant has two seeds: the seed-to-seed spread is unmeasured, so no difference above can be "
-                     "read as one between variants.")  # fmt: skip
+        lines.append(
+            "No variant has two seeds: the seed-to-seed spread is unmeasured, so no difference above can be "
+            "read as one between variants."
+        )
     else:
         dof = f"{sp['dof']} degree{'s' if sp['dof'] > 1 else ''} of freedom"
-        power = (f"At {sp['seeds']} seeds per variant a difference of {_pct(sp['mdd'])} points is found 80% of the "
-                 "time by the t-test above (α 0.05, Student's noncentral t)" if sp["mdd"] is not None else
-                 "With one seed of some variant no detectable difference is given (its pairs still take the pooled σ "
-                 "above)")  # fmt: skip
-        lines.append(f"Pooled std over seeds of the seen mean: {_pct(sp['sigma'])} points ({dof}; the evaluation "
-                     f"episodes alone give {_pct(sp['sigma_eval'])}). {power}; "
-                     f"{sp['seeds_for_10_points']} seeds per variant resolve 10 points.")  # fmt: skip
+        power = (
+            f"At {sp['seeds']} seeds per variant a difference of {_pct(sp['mdd'])} points is found 80% of the "
+            "time by the t-test above (α 0.05, Student's noncentral t)"
+            if sp["mdd"] is not None
+            else "With one seed of some variant no detectable difference is given (its pairs still take the pooled σ "
+            "above)"
+        )
+        lines.append(
+            f"Pooled std over seeds of the seen mean: {_pct(sp['sigma'])} points ({dof}; the evaluation "
+            f"episodes alone give {_pct(sp['sigma_eval'])}). {power}; "
+            f"{sp['seeds_for_10_points']} seeds per variant resolve 10 points."
+        )
     return "\n".join(lines) + "\n"
 
 

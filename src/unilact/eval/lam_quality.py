@@ -76,7 +76,9 @@ def _run(model, windows, indices, recon: bool = True, seed: int = 0) -> dict:
                 changed[key][m] += float((err * mask).sum())
             changed["pixels"][m] += float(mask.sum())
             z1, z2 = (_random_codes(model, m, c, gen) for _ in range(2))
-            sens["between_codes"][m] += float((model.fdm[m](o_t[m], z1) - model.fdm[m](o_t[m], z2)).abs().mean(dim=(1, 2, 3)).sum())
+            sens["between_codes"][m] += float(
+                (model.fdm[m](o_t[m], z1) - model.fdm[m](o_t[m], z2)).abs().mean(dim=(1, 2, 3)).sum()
+            )
             sens["from_o_t"][m] += float((own - copy).abs().mean(dim=(1, 2, 3)).sum())
         actions.append(batch["actions"].mean(dim=1).cpu().numpy())  # (B, A): mean action over the H steps
         n += len(batch["actions"])
@@ -94,10 +96,13 @@ def _run(model, windows, indices, recon: bool = True, seed: int = 0) -> dict:
             out[name] = {m: v / px[m] if px[m] else float("nan") for m, v in changed[key].items()}
         out["changed_fraction"] = {m: px[m] / (n * model.cfg.image_size**2) for m in px}
         out["fdm_sensitivity"] = {
-            m: {"between_codes": sens["between_codes"][m] / n, "from_o_t": sens["from_o_t"][m] / n,
-                "ratio": sens["between_codes"][m] / sens["from_o_t"][m] if sens["from_o_t"][m] else float("nan")}
+            m: {
+                "between_codes": sens["between_codes"][m] / n,
+                "from_o_t": sens["from_o_t"][m] / n,
+                "ratio": sens["between_codes"][m] / sens["from_o_t"][m] if sens["from_o_t"][m] else float("nan"),
+            }
             for m in model.modalities
-        }  # fmt: skip
+        }
     return out
 
 
@@ -157,8 +162,12 @@ def code_spread(model, codes: dict) -> dict:
         vecs = _embeddings(model, name, used[None])[0].float()  # (K, D)
         norm = float(vecs.norm(dim=-1).mean())
         pairwise = float(torch.pdist(vecs).mean()) if len(vecs) > 1 else 0.0
-        out[name] = {"spread": pairwise / norm if norm else 0.0, "mean_pairwise": pairwise, "mean_norm": norm,
-                     "codes": len(vecs)}  # fmt: skip
+        out[name] = {
+            "spread": pairwise / norm if norm else 0.0,
+            "mean_pairwise": pairwise,
+            "mean_norm": norm,
+            "codes": len(vecs),
+        }
     return out
 
 
@@ -240,8 +249,11 @@ def probe(model, train_windows, val_windows, max_train: int = 4000, seed: int = 
     out = {}
     for name in tr["feats"]:
         x, y, xv, yv = tr["feats"][name], tr["actions"], va["feats"][name], va["actions"]
-        out[name] = {"r2": ridge_r2(x, y, xv, yv), "r2_dims": ridge_r2(x, y, xv, yv, per_dim=True),
-                     "r2_shuffled": ridge_r2(rng.permutation(x), y, rng.permutation(xv), yv)}  # fmt: skip
+        out[name] = {
+            "r2": ridge_r2(x, y, xv, yv),
+            "r2_dims": ridge_r2(x, y, xv, yv, per_dim=True),
+            "r2_shuffled": ridge_r2(rng.permutation(x), y, rng.permutation(xv), yv),
+        }
         if seen and fit_seen.sum() >= 2:
             for key, mask in scored.items():
                 if mask.sum() >= 2:
@@ -252,8 +264,7 @@ def probe(model, train_windows, val_windows, max_train: int = 4000, seed: int = 
 # ---------------------------------------------------------------- report
 
 
-def write_lam_report(model, run: Path, train_windows, val_windows, eval_idx, meta: dict,
-                     probe_max: int = 4000) -> Path:  # fmt: skip
+def write_lam_report(model, run: Path, train_windows, val_windows, eval_idx, meta: dict, probe_max: int = 4000) -> Path:
     """lam_report.md with reconstruction vs copy and vs another pair's latents (full frame and
     changed pixels), the decoder's sensitivity to its codes, code usage and spread, probe R² (fit on
     at most `probe_max` training windows), grids and curves; the figures in lam_quality.json."""
@@ -264,8 +275,16 @@ def write_lam_report(model, run: Path, train_windows, val_windows, eval_idx, met
     use = codebook_usage(model, r["codes"])
     spread = code_spread(model, r["codes"])
     pr = probe(model, train_windows, val_windows, max_train=probe_max)
-    keys = ("mse", "mse_copy", "mse_other_latent", "mse_changed", "mse_changed_copy", "mse_changed_other_latent",
-            "changed_fraction", "fdm_sensitivity")  # fmt: skip
+    keys = (
+        "mse",
+        "mse_copy",
+        "mse_other_latent",
+        "mse_changed",
+        "mse_changed_copy",
+        "mse_changed_other_latent",
+        "changed_fraction",
+        "fdm_sensitivity",
+    )
     result = {
         "mode": model.cfg.mode,
         **{k: r[k] for k in keys},
@@ -308,42 +327,72 @@ def report_lines(q: dict, meta: dict) -> list[str]:
     for m in q["mse"]:
         for label, own, other, copy in (
             ("full frame", q["mse"][m], q["mse_other_latent"][m], q["mse_copy"][m]),
-            (f"changed ({q['changed_fraction'][m]:.1%})", q["mse_changed"][m], q["mse_changed_other_latent"][m],
-             q["mse_changed_copy"][m]),
-        ):  # fmt: skip
-            lines.append(f"| {m} | {label} | {own:.5f} | {other:.5f} | {copy:.5f} | {_ratio(own, copy)} "
-                         f"| {_ratio(other, own)} |")  # fmt: skip
-    lines += ["", "## Does the decoder read its codes?", "",
-              "Sensitivity: mean |FDM(o_t, z1) − FDM(o_t, z2)| over two random code sets (drawn from the codes in "
-              "use) against mean |FDM(o_t, z) − o_t|, the change the decoder predicts. Near 0: the codes do not "
-              "move its output.", "",
-              "| modality | between code sets | predicted change | sensitivity |", "|---|---|---|---|"]  # fmt: skip
+            (
+                f"changed ({q['changed_fraction'][m]:.1%})",
+                q["mse_changed"][m],
+                q["mse_changed_other_latent"][m],
+                q["mse_changed_copy"][m],
+            ),
+        ):
+            lines.append(
+                f"| {m} | {label} | {own:.5f} | {other:.5f} | {copy:.5f} | {_ratio(own, copy)} | {_ratio(other, own)} |"
+            )
+    lines += [
+        "",
+        "## Does the decoder read its codes?",
+        "",
+        "Sensitivity: mean |FDM(o_t, z1) − FDM(o_t, z2)| over two random code sets (drawn from the codes in "
+        "use) against mean |FDM(o_t, z) − o_t|, the change the decoder predicts. Near 0: the codes do not "
+        "move its output.",
+        "",
+        "| modality | between code sets | predicted change | sensitivity |",
+        "|---|---|---|---|",
+    ]
     for m, v in q["fdm_sensitivity"].items():
         lines.append(f"| {m} | {v['between_codes']:.5f} | {v['from_o_t']:.5f} | {v['ratio']:.3f} |")
-    lines += ["", "## Code usage", "",
-              "Spread: mean pairwise distance / mean norm of the code vectors in use; near 0 when many indices "
-              "point at one vector, whatever the perplexity.", "",
-              "| codebook | active codes | perplexity | spread | mean pairwise distance | mean norm |",
-              "|---|---|---|---|---|---|"]  # fmt: skip
+    lines += [
+        "",
+        "## Code usage",
+        "",
+        "Spread: mean pairwise distance / mean norm of the code vectors in use; near 0 when many indices "
+        "point at one vector, whatever the perplexity.",
+        "",
+        "| codebook | active codes | perplexity | spread | mean pairwise distance | mean norm |",
+        "|---|---|---|---|---|---|",
+    ]
     for name, u in q["usage"].items():
         sp = q["code_spread"][name]
-        lines.append(f"| {name} | {u['active']} / {u['size']} ({u['active'] / u['size']:.0%}) | {u['perplexity']:.1f} "
-                     f"| {sp['spread']:.3f} | {sp['mean_pairwise']:.3f} | {sp['mean_norm']:.3f} |")  # fmt: skip
-    lines += ["", "## Probe: latent -> mean action over the H steps (ridge, held-out R²)", "",
-              "*All*: fit on training windows of every task with actions. *Seen* / *video-only*: fit on the seen "
-              "tasks' training windows only, scored on the held-out windows of the seen and of the video-only "
-              "tasks (does the code -> action map transfer to tasks without demos). Per action dimension: in the "
-              "order of the dataset's actions (Meta-World: x, y, z, gripper).", "",
-              "| codes | R² all | R² all per action dimension | R² shuffled latents | R² seen | R² video-only |",
-              "|---|---|---|---|---|---|"]  # fmt: skip
+        lines.append(
+            f"| {name} | {u['active']} / {u['size']} ({u['active'] / u['size']:.0%}) | {u['perplexity']:.1f} "
+            f"| {sp['spread']:.3f} | {sp['mean_pairwise']:.3f} | {sp['mean_norm']:.3f} |"
+        )
+    lines += [
+        "",
+        "## Probe: latent -> mean action over the H steps (ridge, held-out R²)",
+        "",
+        "*All*: fit on training windows of every task with actions. *Seen* / *video-only*: fit on the seen "
+        "tasks' training windows only, scored on the held-out windows of the seen and of the video-only "
+        "tasks (does the code -> action map transfer to tasks without demos). Per action dimension: in the "
+        "order of the dataset's actions (Meta-World: x, y, z, gripper).",
+        "",
+        "| codes | R² all | R² all per action dimension | R² shuffled latents | R² seen | R² video-only |",
+        "|---|---|---|---|---|---|",
+    ]
     for name, p in q["probe"].items():
         cells = [f"{p[k]:.3f}" if k in p else "–" for k in ("r2", "r2_shuffled", "r2_seen", "r2_video_only")]
         cells.insert(1, " / ".join(f"{v:.2f}" for v in p["r2_dims"]) if "r2_dims" in p else "–")
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
     if not q["probe"]:
         lines += ["", "No probe: the training or the held-out pairs have fewer than two windows with actions."]
-    lines += ["", "![code usage](lam_codes.png)", "", "![reconstructions](lam_recon.png)", "",
-              "![training curves](lam_curves.png)", ""]  # fmt: skip
+    lines += [
+        "",
+        "![code usage](lam_codes.png)",
+        "",
+        "![reconstructions](lam_recon.png)",
+        "",
+        "![training curves](lam_curves.png)",
+        "",
+    ]
     return lines
 
 
@@ -403,11 +452,13 @@ def _plot_curves(metrics: Path, path: Path) -> None:
     axes[0].set_title("train loss", fontsize=9)
     for m in modalities:
         line = axes[1].plot(steps, [r[f"eval/mse_{m}"] for r in evals], label=f"{m} LAM")
-        axes[1].plot(steps, [r[f"eval/mse_copy_{m}"] for r in evals], "--", color=line[0].get_color(),
-                     label=f"{m} copy o_t")  # fmt: skip
+        axes[1].plot(
+            steps, [r[f"eval/mse_copy_{m}"] for r in evals], "--", color=line[0].get_color(), label=f"{m} copy o_t"
+        )
         if all(f"eval/mse_changed_{m}" in r for r in evals):  # runs written before the changed-pixel metrics lack it
-            axes[2].plot(steps, [r[f"eval/mse_changed_other_latent_{m}"] / r[f"eval/mse_changed_{m}"] for r in evals],
-                         label=m)  # fmt: skip
+            axes[2].plot(
+                steps, [r[f"eval/mse_changed_other_latent_{m}"] / r[f"eval/mse_changed_{m}"] for r in evals], label=m
+            )
     axes[1].set_yscale("log")
     axes[1].set_title("held-out reconstruction MSE", fontsize=9)
     axes[1].legend(fontsize=7)

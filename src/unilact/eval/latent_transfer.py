@@ -27,8 +27,10 @@ from unilact.models.policy import TARGET_CODE
 def task_split(episodes: list[dict], ids: list[int]) -> dict[str, list[int]]:
     """{"seen": ids of tasks with a `demo` episode anywhere in the dataset, "unseen": the others}."""
     seen_tasks = {e["task_name"] for e in episodes if e["role"] == "demo"}
-    return {"seen": [i for i in ids if episodes[i]["task_name"] in seen_tasks],
-            "unseen": [i for i in ids if episodes[i]["task_name"] not in seen_tasks]}  # fmt: skip
+    return {
+        "seen": [i for i in ids if episodes[i]["task_name"] in seen_tasks],
+        "unseen": [i for i in ids if episodes[i]["task_name"] not in seen_tasks],
+    }
 
 
 def _majority(codes: np.ndarray) -> float:
@@ -60,16 +62,21 @@ def group_accuracy(model, windows: PolicyWindows, label: str, max_windows: int, 
     tasks = np.array(tasks)
 
     def summary(rows: np.ndarray) -> dict:
-        return {"windows": int(rows.sum()), "generated": float(gen[rows].mean()),
-                "teacher_forced": float(tf[rows].mean()), "majority": _majority(y[rows]),
-                "generated_exact": float(gen[rows].all(axis=1).mean())}  # fmt: skip
+        return {
+            "windows": int(rows.sum()),
+            "generated": float(gen[rows].mean()),
+            "teacher_forced": float(tf[rows].mean()),
+            "majority": _majority(y[rows]),
+            "generated_exact": float(gen[rows].all(axis=1).mean()),
+        }
 
     everything = np.ones(len(tasks), bool)
     return {**summary(everything), "per_task": {t: summary(tasks == t) for t in sorted(set(tasks))}}
 
 
-def latent_transfer(pretrain_run: str | Path, max_windows: int = 512, batch_size: int = 64,
-                    progress: bool = False) -> dict:  # fmt: skip
+def latent_transfer(
+    pretrain_run: str | Path, max_windows: int = 512, batch_size: int = 64, progress: bool = False
+) -> dict:
     """The diagnostic on a stage-2 run's held-out episodes -> {"seen": {...}, "unseen": {...}, ...}
     (a group without held-out episodes is None)."""
     from unilact.train.stage1 import ensure_labels
@@ -81,11 +88,19 @@ def latent_transfer(pretrain_run: str | Path, max_windows: int = 512, batch_size
     cache, label_set = ensure_labels(meta["lam"], meta["dataset"], progress=progress)
     label = f"{label_set}/z_{TARGET_CODE[model.latent.primary]}"
     names = [f"{label_set}/z_{c}" for c in model.latent.sizes]
-    out = {"run": str(Path(pretrain_run)), "target": model.latent.primary, "label": label,
-           "tokens_per_window": model.latent.queries}  # fmt: skip
+    out = {
+        "run": str(Path(pretrain_run)),
+        "target": model.latent.primary,
+        "label": label,
+        "tokens_per_window": model.latent.queries,
+    }
     groups = task_split(cache.episodes, list(meta["val_episodes"]))
-    return {**out, **per_group(cache, meta["chunk"], groups, names,
-                               lambda w: group_accuracy(model, w, label, max_windows, batch_size))}  # fmt: skip
+    return {
+        **out,
+        **per_group(
+            cache, meta["chunk"], groups, names, lambda w: group_accuracy(model, w, label, max_windows, batch_size)
+        ),
+    }
 
 
 def per_group(cache, chunk: int, groups: dict[str, list[int]], labels: list[str], measure) -> dict:
@@ -100,13 +115,17 @@ def per_group(cache, chunk: int, groups: dict[str, list[int]], labels: list[str]
 
 def transfer_text(result: dict) -> list[str]:
     """Markdown rows: one per group, generated / teacher-forced / chance token accuracy."""
-    rows = ["| held-out video | episodes | windows | generated | teacher-forced | majority code | all N tokens right |",
-            "|---|---|---|---|---|---|---|"]  # fmt: skip
+    rows = [
+        "| held-out video | episodes | windows | generated | teacher-forced | majority code | all N tokens right |",
+        "|---|---|---|---|---|---|---|",
+    ]
     for group in ("seen", "unseen"):
         g = result.get(group)
         if g:
-            rows.append(f"| {group} tasks | {g['episodes']} | {g['windows']} | {g['generated']:.3f} | "
-                        f"{g['teacher_forced']:.3f} | {g['majority']:.3f} | {g['generated_exact']:.3f} |")  # fmt: skip
+            rows.append(
+                f"| {group} tasks | {g['episodes']} | {g['windows']} | {g['generated']:.3f} | "
+                f"{g['teacher_forced']:.3f} | {g['majority']:.3f} | {g['generated_exact']:.3f} |"
+            )
         else:
             rows.append(f"| {group} tasks | 0 | – | – | – | – | – |")
     return rows
@@ -146,21 +165,33 @@ def load_transfers(results: Path) -> dict[str, dict]:
 def transfer_markdown(transfers: dict[str, dict], labels: dict[str, str]) -> list[str]:
     """The study report's section: per stage-2 run (variant, seed), generated / teacher-forced /
     chance token accuracy on held-out seen-task and video-only-task windows."""
-    lines = ["## Do the latents carry over to the video-only tasks?", "",
-             "The stage-2 GPT's latent tokens on held-out windows (episodes no stage trained on), generated "
-             "greedily from o_t and the instruction as at inference, against the LAM's labels of (o_t, o_{t+H}); "
-             "teacher-forced: with the true previous tokens fed in; majority: each slot's most frequent code "
-             "(chance). Transfer to an unseen task needs its generated accuracy well above chance, near the "
-             "seen tasks'.", ""]  # fmt: skip
+    lines = [
+        "## Do the latents carry over to the video-only tasks?",
+        "",
+        "The stage-2 GPT's latent tokens on held-out windows (episodes no stage trained on), generated "
+        "greedily from o_t and the instruction as at inference, against the LAM's labels of (o_t, o_{t+H}); "
+        "teacher-forced: with the true previous tokens fed in; majority: each slot's most frequent code "
+        "(chance). Transfer to an unseen task needs its generated accuracy well above chance, near the "
+        "seen tasks'.",
+        "",
+    ]
     if not transfers:
         return [*lines, "No stage-2 run has been measured yet.", ""]
-    lines += ["| stage-2 run | held-out video | windows | generated | teacher-forced | majority | all N right |",
-              "|---|---|---|---|---|---|---|"]  # fmt: skip
+    lines += [
+        "| stage-2 run | held-out video | windows | generated | teacher-forced | majority | all N right |",
+        "|---|---|---|---|---|---|---|",
+    ]
     for name, t in transfers.items():
         variant, _, seed = name.rpartition("-s")
         for group in ("seen", "unseen"):
             g = t.get(group)
-            cells = (f"{g['windows']} | {g['generated']:.3f} | {g['teacher_forced']:.3f} | {g['majority']:.3f} | "
-                     f"{g['generated_exact']:.3f}") if g else "0 | – | – | – | –"  # fmt: skip
+            cells = (
+                (
+                    f"{g['windows']} | {g['generated']:.3f} | {g['teacher_forced']:.3f} | {g['majority']:.3f} | "
+                    f"{g['generated_exact']:.3f}"
+                )
+                if g
+                else "0 | – | – | – | –"
+            )
             lines.append(f"| {labels.get(variant, variant)}, seed {seed} | {group} tasks | {cells} |")
     return [*lines, ""]

@@ -213,8 +213,13 @@ class SimEnv:
         if not bddl.is_file():
             raise LiberoError(f"{bddl}: BDDL file of task {task.name!r} missing; {INSTALL_HINT}")
         self.key, self.seed = CAMERAS[camera], seed
-        self.env = OffScreenRenderEnv(bddl_file_name=str(bddl), camera_names=[camera], camera_heights=resolution,
-                                      camera_widths=resolution, camera_depths=False)  # fmt: skip
+        self.env = OffScreenRenderEnv(
+            bddl_file_name=str(bddl),
+            camera_names=[camera],
+            camera_heights=resolution,
+            camera_widths=resolution,
+            camera_depths=False,
+        )
 
     def reset(self, init_state: np.ndarray) -> np.ndarray:
         # reset() samples the fixtures' placement from the env's RNG; re-seeding first makes the
@@ -394,8 +399,12 @@ def _append(path: Path, row: dict) -> None:
 
 
 def _check_args(episodes, max_steps, execute, camera, resolution, videos_per_task, arm_scale) -> None:
-    for name, value, low, high in (("episodes", episodes, 1, NUM_INIT_STATES), ("max_steps", max_steps, 1, 10_000),
-                                   ("resolution", resolution, 8, 1024), ("videos_per_task", videos_per_task, 0, 50)):  # fmt: skip
+    for name, value, low, high in (
+        ("episodes", episodes, 1, NUM_INIT_STATES),
+        ("max_steps", max_steps, 1, 10_000),
+        ("resolution", resolution, 8, 1024),
+        ("videos_per_task", videos_per_task, 0, 50),
+    ):
         if not isinstance(value, int | np.integer) or isinstance(value, bool) or not low <= value <= high:
             raise ConfigError(f"evaluate_libero: {name} must be an integer in [{low}, {high}], got {value!r}")
     if execute is not None and (not isinstance(execute, int) or execute < 1):
@@ -441,17 +450,33 @@ def evaluate_libero(
     chosen = select_tasks(suite, tasks)
     out = Path(out)
     (out / "videos").mkdir(parents=True, exist_ok=True)
-    header = {"protocol": PROTOCOL, "suite": name, "max_steps": max_steps, "num_steps_wait": NUM_STEPS_WAIT,
-              "env_seed": ENV_SEED, "reseed": "every reset", "camera": camera, "resolution": resolution, "execute": execute,
-              "arm_scale": arm_scale, "policy": policy_fingerprint(policy)}  # fmt: skip
+    header = {
+        "protocol": PROTOCOL,
+        "suite": name,
+        "max_steps": max_steps,
+        "num_steps_wait": NUM_STEPS_WAIT,
+        "env_seed": ENV_SEED,
+        "reseed": "every reset",
+        "camera": camera,
+        "resolution": resolution,
+        "execute": execute,
+        "arm_scale": arm_scale,
+        "policy": policy_fingerprint(policy),
+    }
     path = out / PROGRESS_FILE
     done = _start_progress(path, header, resume)
     todo = {t.id: [i for i in range(episodes) if (t.id, i) not in done] for t in chosen}
     if done:
         log.info("%s: resuming, %d episodes already done", path, len(done))
     create_s = []
-    with tqdm(total=len(chosen) * episodes, initial=len(chosen) * episodes - sum(map(len, todo.values())),
-              desc=f"{name}", unit="ep", disable=not progress, dynamic_ncols=True) as bar:  # fmt: skip
+    with tqdm(
+        total=len(chosen) * episodes,
+        initial=len(chosen) * episodes - sum(map(len, todo.values())),
+        desc=f"{name}",
+        unit="ep",
+        disable=not progress,
+        dynamic_ncols=True,
+    ) as bar:
         for task in chosen:
             if not todo[task.id]:
                 continue
@@ -465,8 +490,16 @@ def evaluate_libero(
             try:
                 for i in todo[task.id]:
                     frames = [] if i < videos_per_task else None
-                    ep = run_episode(policy, env, init_states[i], Episode(task.id, i, task.language), max_steps,
-                                     execute, arm_scale, frames)  # fmt: skip
+                    ep = run_episode(
+                        policy,
+                        env,
+                        init_states[i],
+                        Episode(task.id, i, task.language),
+                        max_steps,
+                        execute,
+                        arm_scale,
+                        frames,
+                    )
                     if frames:
                         ep.video = _write_video(out / "videos", ep, frames)
                     done[(task.id, i)] = ep.row()
@@ -481,8 +514,9 @@ def evaluate_libero(
     result.update(provenance(policy))
     write_json_atomic(out / "eval.json", result)
     labels = [f"task {t.id}" for t in chosen]  # the instructions are in eval.json; most begin alike
-    plot_success(result, out / "success.png", title=f"LIBERO {name}: {result['pc_success']:.1f}%", labels=labels,
-                 legend=False)  # fmt: skip
+    plot_success(
+        result, out / "success.png", title=f"LIBERO {name}: {result['pc_success']:.1f}%", labels=labels, legend=False
+    )
     return result
 
 
@@ -509,8 +543,11 @@ def libero_summary(done: dict, chosen: list[LiberoTask], episodes: int, header: 
             for item, r in zip(summary["per_episode"], mine, strict=True)
         ]
         per_task[t.name] = {"task_id": t.id, "language": t.language, **summary}
-    counters = Counters(env_steps=sum(r["steps"] for r in rows), policy_calls=sum(r["policy_calls"] for r in rows),
-                        policy_s=sum(r["policy_s"] for r in rows))  # fmt: skip
+    counters = Counters(
+        env_steps=sum(r["steps"] for r in rows),
+        policy_calls=sum(r["policy_calls"] for r in rows),
+        policy_s=sum(r["policy_s"] for r in rows),
+    )
     result = {
         "benchmark": "LIBERO",
         "suite": header["suite"],
@@ -527,14 +564,29 @@ def libero_summary(done: dict, chosen: list[LiberoTask], episodes: int, header: 
     h = header
     replan = f"every {h['execute']} actions" if h["execute"] else "after each whole chunk"
     result["settings"] = {
-        **{k: h[k] for k in ("max_steps", "num_steps_wait", "env_seed", "camera", "resolution", "execute",
-                             "arm_scale", "policy")},
+        **{
+            k: h[k]
+            for k in (
+                "max_steps",
+                "num_steps_wait",
+                "env_seed",
+                "camera",
+                "resolution",
+                "execute",
+                "arm_scale",
+                "policy",
+            )
+        },
         "source": h["protocol"],
-        "episodes": episodes, "init_states": f"0..{episodes - 1} of {NUM_INIT_STATES} per task", "fps": FPS,
-        "protocol": (f"LIBERO {h['suite']} ({h['protocol']}): init states 0..{episodes - 1} of {NUM_INIT_STATES} "
-                     f"per task, {h['num_steps_wait']} no-op settle steps, ≤ {h['max_steps']} policy steps at {FPS} Hz, "
-                     f"env seed {h['env_seed']} at every reset, {h['camera']} camera at {h['resolution']} px rotated 180°, "
-                     f"re-planning {replan}."),
-    }  # fmt: skip
+        "episodes": episodes,
+        "init_states": f"0..{episodes - 1} of {NUM_INIT_STATES} per task",
+        "fps": FPS,
+        "protocol": (
+            f"LIBERO {h['suite']} ({h['protocol']}): init states 0..{episodes - 1} of {NUM_INIT_STATES} "
+            f"per task, {h['num_steps_wait']} no-op settle steps, ≤ {h['max_steps']} policy steps at {FPS} Hz, "
+            f"env seed {h['env_seed']} at every reset, {h['camera']} camera at {h['resolution']} px rotated 180°, "
+            f"re-planning {replan}."
+        ),
+    }
     result["videos"] = [r["video"] for r in rows if r.get("video")]
     return result

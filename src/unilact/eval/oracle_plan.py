@@ -56,13 +56,17 @@ def route_errors(model, windows, label_set: str, max_windows: int = 512, batch_s
         if not mask.any():
             continue
         rgb, texts = batch["rgb"], batch["instruction"]
-        mean = {"arm": m.arm_mean.new_zeros(*mask.shape, m.arm_mean.numel()),  # normalised 0 = the mean arm action
-                "gripper": m.arm_mean.new_zeros(mask.shape)}  # (its gripper accuracy is not reported)
-        outs = {"generated": m.generate(rgb, texts, decode=True),
-                # the LAM's labels on the skip route too, whichever codes it was trained to read there
-                "oracle": m(rgb, texts, target, batch["targets"][code_in].clamp(min=0), True, plan_source="labels"),
-                "blocked": m.generate(rgb, texts, decode=False),
-                "mean_action": mean}  # fmt: skip
+        mean = {
+            "arm": m.arm_mean.new_zeros(*mask.shape, m.arm_mean.numel()),  # normalised 0 = the mean arm action
+            "gripper": m.arm_mean.new_zeros(mask.shape),
+        }  # (its gripper accuracy is not reported)
+        outs = {
+            "generated": m.generate(rgb, texts, decode=True),
+            # the LAM's labels on the skip route too, whichever codes it was trained to read there
+            "oracle": m(rgb, texts, target, batch["targets"][code_in].clamp(min=0), True, plan_source="labels"),
+            "blocked": m.generate(rgb, texts, decode=False),
+            "mean_action": mean,
+        }
         for mode, out in outs.items():
             arm, right = _errors(m, batch, m.actions(out))
             sums[mode][0] += arm[mask].sum().item()
@@ -77,8 +81,7 @@ def route_errors(model, windows, label_set: str, max_windows: int = 512, batch_s
     return result
 
 
-def oracle_plan(finetune_run: str | Path, max_windows: int = 512, batch_size: int = 64,
-                progress: bool = False) -> dict:  # fmt: skip
+def oracle_plan(finetune_run: str | Path, max_windows: int = 512, batch_size: int = 64, progress: bool = False) -> dict:
     """The diagnostic of one fine-tuned latent policy -> {"seen": {...}, "unseen": {...}, ...}: seen
     = its held-out demos, unseen = the held-out episodes of the video-only tasks in the split of its
     fine-tuning dataset (`data.holdout`, `data.split_seed` of its run; the --init run may have
@@ -99,12 +102,18 @@ def oracle_plan(finetune_run: str | Path, max_windows: int = 512, batch_size: in
     names = [f"{label_set}/z_{c}" for c in model.latent.sizes]
     data = DataConfig(**meta["data"])
     _, held_out = split_episodes(cache, data.holdout, seed=data.split_seed)
-    groups = {"seen": task_split(cache.episodes, list(meta["val_episodes"]))["seen"],
-              "unseen": task_split(cache.episodes, held_out)["unseen"]}  # fmt: skip
+    groups = {
+        "seen": task_split(cache.episodes, list(meta["val_episodes"]))["seen"],
+        "unseen": task_split(cache.episodes, held_out)["unseen"],
+    }
     groups = {g: [i for i in ids if cache.episodes[i]["has_actions"]] for g, ids in groups.items()}
     out = {"run": str(Path(finetune_run)), "target": model.latent.primary, "label_set": label_set}
-    return {**out, **per_group(cache, meta["chunk"], groups, names,
-                               lambda w: route_errors(model, w, label_set, max_windows, batch_size))}  # fmt: skip
+    return {
+        **out,
+        **per_group(
+            cache, meta["chunk"], groups, names, lambda w: route_errors(model, w, label_set, max_windows, batch_size)
+        ),
+    }
 
 
 # ---------------------------------------------------------------- in the study's results folder
@@ -123,16 +132,23 @@ def load_oracle_plans(results: Path) -> dict[str, dict]:
 def oracle_plan_markdown(plans: dict[str, dict]) -> list[str]:
     """The study report's section: per latent cell, held-out arm L1 acting from generated latents,
     from the LAM's labels (the oracle plan), without latents, and of the mean action."""
-    lines = ["## With the right latents fed in, does the policy act right on a video-only task?", "",
-             "Arm L1 (dataset units, lower is better) of each fine-tuned latent policy's action chunk on held-out "
-             "windows with the expert's actions: its own held-out demos (seen tasks) and the held-out video of the "
-             "video-only tasks (unseen; no stage trained on their actions). Generated: the latents it decodes, as "
-             "it acts; oracle plan: the LAM's labels of (o_t, o_{t+H}) fed in; blocked: no latents; mean action: "
-             "the training-mean arm action. Unseen oracle error near seen means the action route can use a right "
-             "plan, so what fails is the generated latents; unseen oracle as high as blocked means it cannot.", ""]  # fmt: skip
+    lines = [
+        "## With the right latents fed in, does the policy act right on a video-only task?",
+        "",
+        "Arm L1 (dataset units, lower is better) of each fine-tuned latent policy's action chunk on held-out "
+        "windows with the expert's actions: its own held-out demos (seen tasks) and the held-out video of the "
+        "video-only tasks (unseen; no stage trained on their actions). Generated: the latents it decodes, as "
+        "it acts; oracle plan: the LAM's labels of (o_t, o_{t+H}) fed in; blocked: no latents; mean action: "
+        "the training-mean arm action. Unseen oracle error near seen means the action route can use a right "
+        "plan, so what fails is the generated latents; unseen oracle as high as blocked means it cannot.",
+        "",
+    ]
     if not plans:
         return [*lines, "No fine-tuned latent policy has been measured yet.", ""]
-    lines += ["| cell | held-out | windows | generated | oracle plan | blocked | mean action |", "|---|---|---|---|---|---|---|"]
+    lines += [
+        "| cell | held-out | windows | generated | oracle plan | blocked | mean action |",
+        "|---|---|---|---|---|---|---|",
+    ]
     for name, p in plans.items():
         for group in ("seen", "unseen"):
             g = p.get(group)

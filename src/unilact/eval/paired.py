@@ -54,8 +54,16 @@ def paired_bootstrap(a: list, b: list, n_boot: int = 10_000, seed: int = 0, leve
         boot += d[rng.integers(0, len(d), size=(n_boot, len(d)))].mean(axis=1)
     lo, hi, differs = percentile_interval(boot / len(diffs), level)
     diff = float(np.mean([d.mean() for d in diffs]))
-    return {"diff": diff, "lo": lo, "hi": hi, "level": level, "n_boot": n_boot, "groups": len(diffs),
-            "episodes": int(sum(len(d) for d in diffs)), "differs": differs}  # fmt: skip
+    return {
+        "diff": diff,
+        "lo": lo,
+        "hi": hi,
+        "level": level,
+        "n_boot": n_boot,
+        "groups": len(diffs),
+        "episodes": int(sum(len(d) for d in diffs)),
+        "differs": differs,
+    }
 
 
 def episode_outcomes(result: dict, seen: bool | None = None) -> tuple[list[str], list[np.ndarray], list[list[int]]]:
@@ -63,14 +71,28 @@ def episode_outcomes(result: dict, seen: bool | None = None) -> tuple[list[str],
     `seen` True / False keeps the seen / unseen tasks only."""
     tasks = [t for t, r in result["tasks"].items() if seen is None or r["seen"] == seen]
     per = [result["tasks"][t]["per_episode"] for t in tasks]
-    return tasks, [np.array([e["success"] for e in eps], bool) for eps in per], [[e["seed"] for e in eps] for eps in per]
+    return (
+        tasks,
+        [np.array([e["success"] for e in eps], bool) for eps in per],
+        [[e["seed"] for e in eps] for eps in per],
+    )
 
 
 # Evaluation settings two results must share to be compared (eval.json `settings`): the layouts'
 # base seed and seed stream, episodes per task, step limit, re-planning, envs in lockstep (one
 # batched policy call: other numerics), camera, resolution, instructions, decoding.
-COMPARED_SETTINGS = ("seed", "seed_stream", "episodes", "max_steps", "execute", "num_envs", "camera", "resolution",
-                     "instructions", "decode")  # fmt: skip
+COMPARED_SETTINGS = (
+    "seed",
+    "seed_stream",
+    "episodes",
+    "max_steps",
+    "execute",
+    "num_envs",
+    "camera",
+    "resolution",
+    "instructions",
+    "decode",
+)
 # What else `unilact compare` checks two results share (`check_comparable`), by the name `across` takes:
 # the code that evaluated (commit and uncommitted changes), the torch build, and the LAM of two
 # policies of one latent variant (policies of different variants have different LAMs by design).
@@ -97,11 +119,15 @@ def _check_settings(a: dict, b: dict, across: tuple[str, ...], strict: bool = Fa
             key = "execute_setting"
         if strict and (key in sa) != (key in sb):
             lacks = _file(b if key in sa else a, "one of them")
-            raise UnilactError(f"{_pair(a, b)}not paired: {lacks} does not record settings.{key} (written before "
-                               "evaluations recorded it), so it cannot be checked to match; re-run its evaluation")  # fmt: skip
+            raise UnilactError(
+                f"{_pair(a, b)}not paired: {lacks} does not record settings.{key} (written before "
+                "evaluations recorded it), so it cannot be checked to match; re-run its evaluation"
+            )
         if key in sa and key in sb and sa[key] != sb[key]:
-            raise UnilactError(f"{_pair(a, b)}not paired: they were evaluated with other settings (settings.{key}: "
-                               f"{sa[key]!r} vs {sb[key]!r})")  # fmt: skip
+            raise UnilactError(
+                f"{_pair(a, b)}not paired: they were evaluated with other settings (settings.{key}: "
+                f"{sa[key]!r} vs {sb[key]!r})"
+            )
 
 
 def _file(result: dict, default: str = "") -> str:
@@ -138,14 +164,18 @@ def check_comparable(a: dict, b: dict, across: tuple[str, ...] = ()) -> None:
             raise UnilactError(f"across={key!r} is not a field compared ({', '.join(COMPARED_SETTINGS + PROVENANCE)})")
     for r, other in ((a, b), (b, a)):
         if not r.get("settings"):
-            raise UnilactError(f"{_pair(a, b)}not paired: {_file(r, 'one of them')} records no `settings` (written "
-                               f"before evaluations recorded them), so it cannot be checked to pair with "
-                               f"{_file(other, 'the other')}; re-run its evaluation")  # fmt: skip
+            raise UnilactError(
+                f"{_pair(a, b)}not paired: {_file(r, 'one of them')} records no `settings` (written "
+                f"before evaluations recorded them), so it cannot be checked to pair with "
+                f"{_file(other, 'the other')}; re-run its evaluation"
+            )
     _check_settings(a, b, tuple(k for k in across if k in COMPARED_SETTINGS), strict=True)
     pa, pb = a.get("policy") or {}, b.get("policy") or {}
     if pa.get("sha256") and pa.get("sha256") == pb.get("sha256"):
-        raise UnilactError(f"{_pair(a, b)}the same policy twice (policy.sha256 {pa['sha256'][:12]}…): another "
-                           "seed of a variant is another trained policy")  # fmt: skip
+        raise UnilactError(
+            f"{_pair(a, b)}the same policy twice (policy.sha256 {pa['sha256'][:12]}…): another "
+            "seed of a variant is another trained policy"
+        )
     keys = [k for k in PROVENANCE if k not in across and (k != "lam" or pa.get("variant") == pb.get("variant"))]
     for key in keys:
         va, vb = provenance_field(a, key), provenance_field(b, key)
@@ -154,15 +184,19 @@ def check_comparable(a: dict, b: dict, across: tuple[str, ...] = ()) -> None:
         field = {"code": "code (commit, uncommitted changes)", "torch": "torch", "lam": "policy.lam.sha256"}[key]
         if va is None or vb is None:
             lacks = _file(a if va is None else b, "one of them")
-            raise UnilactError(f"{_pair(a, b)}not paired: {lacks} does not record {field}; pass --across {key} to "
-                               "compare them anyway")  # fmt: skip
+            raise UnilactError(
+                f"{_pair(a, b)}not paired: {lacks} does not record {field}; pass --across {key} to compare them anyway"
+            )
         if va != vb:
-            raise UnilactError(f"{_pair(a, b)}not paired: {field} differs ({va!r} vs {vb!r}); pass --across {key} to "
-                               "compare across it on purpose")  # fmt: skip
+            raise UnilactError(
+                f"{_pair(a, b)}not paired: {field} differs ({va!r} vs {vb!r}); pass --across {key} to "
+                "compare across it on purpose"
+            )
 
 
-def aligned_outcomes(a: dict, b: dict, seen: bool | None = None,
-                     across: tuple[str, ...] = ()) -> tuple[list[str], list[np.ndarray], list[np.ndarray]]:  # fmt: skip
+def aligned_outcomes(
+    a: dict, b: dict, seen: bool | None = None, across: tuple[str, ...] = ()
+) -> tuple[list[str], list[np.ndarray], list[np.ndarray]]:
     """(tasks, a's per-task success arrays, b's in the same task order) of two eval.json results,
     over their seen / unseen / all tasks. Results evaluated with other settings (`check_same_settings`)
     or that did not run the same tasks on the same layout seeds cannot be paired: a `UnilactError`
@@ -176,12 +210,16 @@ def aligned_outcomes(a: dict, b: dict, seen: bool | None = None,
     out_b, seeds_b = [out_b[i] for i in order], [seeds_b[i] for i in order]
     for task, sa, sb in zip(tasks_a, seeds_a, seeds_b, strict=True):
         if sa != sb:
-            raise UnilactError(f"{_pair(a, b)}not paired: {task} ran on other layouts ({len(sa)} episodes, seeds {sa[:3]}... "
-                               f"vs {len(sb)} episodes, seeds {sb[:3]}...)")  # fmt: skip
+            raise UnilactError(
+                f"{_pair(a, b)}not paired: {task} ran on other layouts ({len(sa)} episodes, seeds {sa[:3]}... "
+                f"vs {len(sb)} episodes, seeds {sb[:3]}...)"
+            )
     return tasks_a, out_a, out_b
 
 
-def paired_difference(a: dict, b: dict, seen: bool | None = None, across: tuple[str, ...] = (), **kwargs) -> dict | None:
+def paired_difference(
+    a: dict, b: dict, seen: bool | None = None, across: tuple[str, ...] = (), **kwargs
+) -> dict | None:
     """`paired_bootstrap` of two eval.json results (a - b) over their seen / unseen / all tasks:
     one trained policy a side, so the interval covers the evaluation episodes only
     (`study_stats.COVERS["episodes"]`). None when there is no such task; results not run on the same

@@ -31,28 +31,43 @@ def write_policy_report(run: Path, title: str, meta: dict, baselines: dict[str, 
     trains = [r for r in rows if "train/loss" in r]
     last = evals[-1] if evals else {}
     dataset = Path(meta["dataset"]).name if meta.get("dataset") else None  # names, not this machine's paths
-    lines = [f"# {title}", "", f"Run `{Path(run).name}`, step {meta.get('step', '?')}; dataset `{dataset}`; "
-             f"{len(meta.get('train_episodes', []))} training / {len(meta.get('val_episodes', []))} held-out episodes.",
-             ""]  # fmt: skip
+    lines = [
+        f"# {title}",
+        "",
+        f"Run `{Path(run).name}`, step {meta.get('step', '?')}; dataset `{dataset}`; "
+        f"{len(meta.get('train_episodes', []))} training / {len(meta.get('val_episodes', []))} held-out episodes.",
+        "",
+    ]
     saved = run / "config.json"  # the policy's own settings, as save_policy wrote them
     if saved.is_file() and "policy" in (policy := json.loads(saved.read_text())):
         lines += [policy_head_line(policy["policy"]), ""]
     if meta.get("demos_per_task"):
         cap = meta.get("demos_per_task_cap")
-        lines += [f"Demos per task ({'all training demos' if cap is None else f'at most {cap}, finetune.demos_per_task'}): "
-                  + ", ".join(f"{t} {n}" for t, n in meta["demos_per_task"].items()) + ".", ""]  # fmt: skip
+        lines += [
+            f"Demos per task ({'all training demos' if cap is None else f'at most {cap}, finetune.demos_per_task'}): "
+            + ", ".join(f"{t} {n}" for t, n in meta["demos_per_task"].items())
+            + ".",
+            "",
+        ]
     if not meta.get("val_episodes"):
-        lines += ["No episodes could be held out (one per task): the 'held-out' numbers below are on the training "
-                  "episodes.", ""]  # fmt: skip
+        lines += [
+            "No episodes could be held out (one per task): the 'held-out' numbers below are on the training episodes.",
+            "",
+        ]
     accs = sorted(k for k in last if k.startswith("eval/acc_"))
     if accs:
-        lines += ["| latent target | held-out top-1 | most-frequent-code baseline | cross-entropy |", "|---|---|---|---|"]
+        lines += [
+            "| latent target | held-out top-1 | most-frequent-code baseline | cross-entropy |",
+            "|---|---|---|---|",
+        ]
         for k in accs:
             t = k.removeprefix("eval/acc_")
             base = (baselines or {}).get(t)
             ce = last.get(f"eval/ce_{t}")
-            lines.append(f"| {NAMES.get(t, t)} | {last[k]:.3f} | {'' if base is None else f'{base:.3f}'} | "
-                         f"{'' if ce is None else f'{ce:.3f}'} |")  # fmt: skip
+            lines.append(
+                f"| {NAMES.get(t, t)} | {last[k]:.3f} | {'' if base is None else f'{base:.3f}'} | "
+                f"{'' if ce is None else f'{ce:.3f}'} |"
+            )
         lines.append("")
     acts = [m for m in ("decode", "skip") if f"eval/l1_arm_{m}" in last]
     if acts:

@@ -51,10 +51,18 @@ def policy_record(run: str | Path) -> dict:
     head = {k: v for k, v in (meta.get("policy") or {}).items() if k in HEAD_KEYS}
     lam = Path(meta["lam"]) / "model.safetensors" if meta.get("lam") else None
     lam = {"path": meta["lam"], "sha256": file_sha256(lam) if lam.is_file() else None} if lam else None
-    return {"path": str(run), "sha256": file_sha256(run / "model.safetensors"),
-            "variant": latent["mode"] if latent else "none", "preset": preset, "seed": seed,
-            "init": meta.get("init"), "stage": meta.get("stage"), "step": meta.get("step"), "head": head,
-            "lam": lam}  # fmt: skip
+    return {
+        "path": str(run),
+        "sha256": file_sha256(run / "model.safetensors"),
+        "variant": latent["mode"] if latent else "none",
+        "preset": preset,
+        "seed": seed,
+        "init": meta.get("init"),
+        "stage": meta.get("stage"),
+        "step": meta.get("step"),
+        "head": head,
+        "lam": lam,
+    }
 
 
 def code_record() -> dict:
@@ -62,8 +70,13 @@ def code_record() -> dict:
     here = Path(__file__).parent
     try:
         head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=here, capture_output=True, text=True, timeout=10)
-        status = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=here,
-                                capture_output=True, text=True, timeout=10)  # fmt: skip
+        status = subprocess.run(
+            ["git", "status", "--porcelain", "--untracked-files=no"],
+            cwd=here,
+            capture_output=True,
+            text=True,
+            timeout=10,
+        )
     except (OSError, subprocess.SubprocessError):
         return {"commit": None, "dirty": None}
     if head.returncode or status.returncode:
@@ -96,5 +109,10 @@ def provenance(policy) -> dict:
     import torch
 
     run = getattr(policy, "run", None)
-    return {"policy": policy_record(run) if run is not None else None, "code": code_record(),
-            "torch": torch.__version__, "cpu": cpu_name(), "torch_threads": torch.get_num_threads()}  # fmt: skip
+    return {
+        "policy": policy_record(run) if run is not None else None,
+        "code": code_record(),
+        "torch": torch.__version__,
+        "cpu": cpu_name(),
+        "torch_threads": torch.get_num_threads(),
+    }

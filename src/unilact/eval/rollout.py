@@ -266,8 +266,13 @@ def evaluate(
     camera = camera or (trained["name"] if trained else "workspace")
     resolution = resolution or (trained["resolution"] if trained else 128)
     if trained and (camera, resolution) != (trained["name"], trained["resolution"]):
-        log.warning("evaluate: the policy was trained on %s frames at %d px, evaluated on %s at %d px", trained["name"],
-                    trained["resolution"], camera, resolution)  # fmt: skip
+        log.warning(
+            "evaluate: the policy was trained on %s frames at %d px, evaluated on %s at %d px",
+            trained["name"],
+            trained["resolution"],
+            camera,
+            resolution,
+        )
     _check_args(episodes, max_steps, execute, num_envs, videos_per_task, camera, resolution, instructions)
     tasks = resolve_tasks(tasks)
     seen = set(tasks) if seen_tasks is None else set(resolve_tasks(seen_tasks))
@@ -288,20 +293,37 @@ def evaluate(
         for task in tasks:
             bar.set_description(f"eval {task}")
             results = evaluate_task(
-                policy, task, episodes, counters, max_steps=max_steps, seed=seed, num_envs=num_envs,
-                videos_per_task=videos_per_task, camera=camera, resolution=resolution, instructions=instructions,
+                policy,
+                task,
+                episodes,
+                counters,
+                max_steps=max_steps,
+                seed=seed,
+                num_envs=num_envs,
+                videos_per_task=videos_per_task,
+                camera=camera,
+                resolution=resolution,
+                instructions=instructions,
                 on_episode=on_episode,
-            )  # fmt: skip
+            )
             videos += _write_videos(out / "videos", task, results)
             per_task[task] = task_summary(results, task in seen)
     wall = time.perf_counter() - start
     result = summarize(per_task, wall, counters)
     result["settings"] = {
-        "episodes": episodes, "max_steps": max_steps, "execute": counters.execute, "execute_setting": execute, "seed": seed,
-        "seed_stream": f"eval_seed (SeedSequence tag {EVAL_TAG}; collection uses tag 0)", "num_envs": num_envs,
-        "camera": camera, "resolution": resolution, "policy_camera": trained, "instructions": instructions,
+        "episodes": episodes,
+        "max_steps": max_steps,
+        "execute": counters.execute,
+        "execute_setting": execute,
+        "seed": seed,
+        "seed_stream": f"eval_seed (SeedSequence tag {EVAL_TAG}; collection uses tag 0)",
+        "num_envs": num_envs,
+        "camera": camera,
+        "resolution": resolution,
+        "policy_camera": trained,
+        "instructions": instructions,
         "decode": getattr(policy, "decode", None),  # None: an acting object without the choice
-    }  # fmt: skip
+    }
     result.update(provenance(policy))
     result["videos"] = videos
     plot_success(result, out / "success.png")
@@ -388,7 +410,9 @@ def plot_success(
     ax.set_title(title or f"Meta-World closed loop: {result['pc_success']:.1f}% overall")
     present = sorted({r["seen"] for r in rows}, reverse=True)
     if legend:
-        ax.legend(handles=[Patch(color=colours[s], label="seen" if s else "unseen") for s in present], loc="upper right")
+        ax.legend(
+            handles=[Patch(color=colours[s], label="seen" if s else "unseen") for s in present], loc="upper right"
+        )
     fig.tight_layout()
     with atomic_path(Path(path)) as tmp:
         fig.savefig(tmp, dpi=120, format="png")
@@ -434,14 +458,22 @@ def provenance_lines(result: dict) -> list[str]:
 
     p, code, out = result.get("policy"), result.get("code") or {}, []
     if p:
-        out.append(f"Policy `{p['path']}` (model.safetensors sha256 {p['sha256'][:12]}…; variant {p['variant']}, "
-                   f"preset {p.get('preset') or 'not recorded'}, training seed {p.get('seed')}, "
-                   f"initialised from {p.get('init') or 'scratch'}).")  # fmt: skip
+        out.append(
+            f"Policy `{p['path']}` (model.safetensors sha256 {p['sha256'][:12]}…; variant {p['variant']}, "
+            f"preset {p.get('preset') or 'not recorded'}, training seed {p.get('seed')}, "
+            f"initialised from {p.get('init') or 'scratch'})."
+        )
         if "head" in p:
             out.append(policy_head_line(p["head"]))
     if result.get("torch"):
         commit = code.get("commit")
-        where = f"code {commit[:12]}{' with uncommitted changes' if code.get('dirty') else ''}" if commit else "code outside git"
-        out.append(f"Evaluated by {where}, torch {result['torch']} on {result.get('cpu')} "
-                   f"({result.get('torch_threads')} threads).")  # fmt: skip
+        where = (
+            f"code {commit[:12]}{' with uncommitted changes' if code.get('dirty') else ''}"
+            if commit
+            else "code outside git"
+        )
+        out.append(
+            f"Evaluated by {where}, torch {result['torch']} on {result.get('cpu')} "
+            f"({result.get('torch_threads')} threads)."
+        )
     return out

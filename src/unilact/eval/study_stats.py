@@ -74,8 +74,9 @@ def mean_rate(per_task: dict, which: bool | None) -> float | None:
     return float(np.mean(rates)) if rates else None
 
 
-def seed_outcomes(a: list[dict], b: list[dict], seen: bool | None = None, tasks: list[str] | None = None,
-                  across: tuple[str, ...] = ()) -> tuple[list[str], list[np.ndarray], list[np.ndarray]]:  # fmt: skip
+def seed_outcomes(
+    a: list[dict], b: list[dict], seen: bool | None = None, tasks: list[str] | None = None, across: tuple[str, ...] = ()
+) -> tuple[list[str], list[np.ndarray], list[np.ndarray]]:
     """(tasks, per task a (S_a, E_t) and b (S_b, E_t) success arrays) of two variants' per-seed
     eval.json results, every one checked against a[0]: same tasks, same layout seeds."""
     if not a or not b:
@@ -92,8 +93,13 @@ def seed_outcomes(a: list[dict], b: list[dict], seen: bool | None = None, tasks:
     return [names[i] for i in keep], stack[0], stack[1]
 
 
-def split_seed_means(results: list[dict], ref: dict, seen: bool | None = None, tasks: list[str] | None = None,
-                     across: tuple[str, ...] = ()) -> np.ndarray:  # fmt: skip
+def split_seed_means(
+    results: list[dict],
+    ref: dict,
+    seen: bool | None = None,
+    tasks: list[str] | None = None,
+    across: tuple[str, ...] = (),
+) -> np.ndarray:
     """(S,) each seed's mean over the split's tasks (or `tasks` only) of its per-task success rate,
     from the per-episode outcomes, every result checked against `ref` (`paired.aligned_outcomes`)."""
     means = []
@@ -111,8 +117,13 @@ def _same_results(g: list[dict], f: list[dict]) -> bool:
     return g is f or g == f
 
 
-def family_seed_ss(family: list[list[dict]], ref: dict, seen: bool | None = None, tasks: list[str] | None = None,
-                   across: tuple[str, ...] = ()) -> tuple[float, int]:  # fmt: skip
+def family_seed_ss(
+    family: list[list[dict]],
+    ref: dict,
+    seen: bool | None = None,
+    tasks: list[str] | None = None,
+    across: tuple[str, ...] = (),
+) -> tuple[float, int]:
     """(Σ_v Σ_s (x_vs - x̄_v)², Σ_v (S_v - 1)) of the per-seed split means over the variants of
     `family` with two seeds or more: the within-variant sum of squares and its degrees of freedom.
     A variant whose every seed scores 0% (or every seed 100%), e.g. on unseen tasks nothing solves,
@@ -146,9 +157,17 @@ def welch_se_df(x: np.ndarray, y: np.ndarray) -> tuple[float, float]:
     return math.sqrt(se2), se2**2 / sum(v**2 / df for v, df in terms)
 
 
-def seed_difference(a: list[dict], b: list[dict], seen: bool | None = None, tasks: list[str] | None = None,
-                    level: float = 0.95, n_boot: int = 10_000, seed: int = 0,
-                    across: tuple[str, ...] = (), family: list[list[dict]] | None = None) -> dict | None:  # fmt: skip
+def seed_difference(
+    a: list[dict],
+    b: list[dict],
+    seen: bool | None = None,
+    tasks: list[str] | None = None,
+    level: float = 0.95,
+    n_boot: int = 10_000,
+    seed: int = 0,
+    across: tuple[str, ...] = (),
+    family: list[list[dict]] | None = None,
+) -> dict | None:
     """Variant a - variant b on the seen / unseen / all tasks (or `tasks` only), each a list of
     eval.json results (one per policy seed), with a t interval over the per-seed means.
 
@@ -172,8 +191,14 @@ def seed_difference(a: list[dict], b: list[dict], seen: bool | None = None, task
     if not names:
         return None
     diff = float(np.mean([ta.mean() - tb.mean() for ta, tb in zip(xa, xb, strict=True)]))
-    out = {"diff": diff, "level": level, "tasks": names, "seeds_a": len(a), "seeds_b": len(b),
-           "episodes_per_task": int(xa[0].shape[1])}  # fmt: skip
+    out = {
+        "diff": diff,
+        "level": level,
+        "tasks": names,
+        "seeds_a": len(a),
+        "seeds_b": len(b),
+        "episodes_per_task": int(xa[0].shape[1]),
+    }
     ma = np.mean([ta.mean(-1) for ta in xa], axis=0)  # (S_a,) each seed's mean over tasks of its rates
     mb = np.mean([tb.mean(-1) for tb in xb], axis=0)
     if _has_spread(ma) and _has_spread(mb):
@@ -185,29 +210,53 @@ def seed_difference(a: list[dict], b: list[dict], seen: bool | None = None, task
         ss, df = family_seed_ss(family, a[0], seen, names, across)
         if df < 1:  # no variant with a seed spread: nothing to estimate a seed variance from
             d = paired_bootstrap([ta[0] for ta in xa], [tb[0] for tb in xb], n_boot=n_boot, seed=seed, level=level)
-            return {**out, "lo": d["lo"], "hi": d["hi"], "differs": d["differs"], "method": "episodes", "df": None,
-                    "se": None, "pooled": None, "mdd": None, "sigma_a": None, "sigma_b": None, "n_boot": n_boot,
-                    "covers": COVERS["episodes"]}  # fmt: skip
+            return {
+                **out,
+                "lo": d["lo"],
+                "hi": d["hi"],
+                "differs": d["differs"],
+                "method": "episodes",
+                "df": None,
+                "se": None,
+                "pooled": None,
+                "mdd": None,
+                "sigma_a": None,
+                "sigma_b": None,
+                "n_boot": n_boot,
+                "covers": COVERS["episodes"],
+            }
         var_a = var_b = ss / df
         se, pooled = math.sqrt(var_a * (1 / len(ma) + 1 / len(mb))), True
     d = float(ma.mean() - mb.mean())
     half = t_quantile((1 + level) / 2, df) * se
     lo, hi = round(d - half, 12), round(d + half, 12)  # as `percentile_interval`, so an exact 0 stays 0
     lo, hi = max(lo, -1.0), min(hi, 1.0)  # a difference of success rates lies in [-1, 1]: at df 1-2 t can pass it
-    return {**out, "lo": lo, "hi": hi, "differs": not lo <= 0.0 <= hi, "method": "t", "df": df, "se": se,
-            "pooled": pooled, "mdd": _noncentrality(df, 1 - level, 0.8) * se,
-            "sigma_a": math.sqrt(var_a), "sigma_b": math.sqrt(var_b),
-            "covers": COVERS["pooled" if pooled else "t"]}  # fmt: skip
+    return {
+        **out,
+        "lo": lo,
+        "hi": hi,
+        "differs": not lo <= 0.0 <= hi,
+        "method": "t",
+        "df": df,
+        "se": se,
+        "pooled": pooled,
+        "mdd": _noncentrality(df, 1 - level, 0.8) * se,
+        "sigma_a": math.sqrt(var_a),
+        "sigma_b": math.sqrt(var_b),
+        "covers": COVERS["pooled" if pooled else "t"],
+    }
 
 
 # What an interval of `seed_difference` covers, by method (and, for `t`, whether its variance was pooled):
 # the line reports print beside it.
-COVERS = {"t": "intervals over training seeds (Welch's t on the per-seed means: each variant's own seed variance, "
-               "Welch–Satterthwaite degrees of freedom; each seed's evaluation noise inside its term)",
-          "pooled": "intervals over training seeds with the seed variance pooled over every variant compared and "
-                    "assumed equal across them (a side with one seed, or every seed at 0% or 100%, has none of its "
-                    "own; each seed's evaluation noise inside its term)",
-          "episodes": "intervals over episodes only; training-seed variance not included"}  # fmt: skip
+COVERS = {
+    "t": "intervals over training seeds (Welch's t on the per-seed means: each variant's own seed variance, "
+    "Welch–Satterthwaite degrees of freedom; each seed's evaluation noise inside its term)",
+    "pooled": "intervals over training seeds with the seed variance pooled over every variant compared and "
+    "assumed equal across them (a side with one seed, or every seed at 0% or 100%, has none of its "
+    "own; each seed's evaluation noise inside its term)",
+    "episodes": "intervals over episodes only; training-seed variance not included",
+}
 
 
 def pooled_t_interval(d: float, ss: float, df: int, n_a: int, n_b: int, level: float = 0.95) -> tuple[float, float]:
@@ -269,8 +318,9 @@ def evaluation_std(result: dict, seen: bool | None = True) -> float | None:
     return math.sqrt(sum(p * (1 - p) / n for p, n in rates)) / len(rates)
 
 
-def detectable_difference(sigma: float, seeds: int, alpha: float = 0.05, power: float = 0.8,
-                          sigma_b: float | None = None) -> float | None:  # fmt: skip
+def detectable_difference(
+    sigma: float, seeds: int, alpha: float = 0.05, power: float = 0.8, sigma_b: float | None = None
+) -> float | None:
     """Smallest difference of two variants' means over `seeds` seeds each, their seed stds `sigma`
     and `sigma_b` (default `sigma`), that the two-sided Welch test of `seed_difference` finds with
     probability `power` at `alpha`: δ · sqrt((σ² + σ_b²) / seeds), δ the noncentrality at which
@@ -312,8 +362,9 @@ def _noncentrality(df: float, alpha: float, power: float) -> float:
     return float(brentq(gap, 0.0, top, xtol=1e-10))
 
 
-def seeds_needed(sigma: float, difference: float, alpha: float = 0.05, power: float = 0.8,
-                 sigma_b: float | None = None) -> int:  # fmt: skip
+def seeds_needed(
+    sigma: float, difference: float, alpha: float = 0.05, power: float = 0.8, sigma_b: float | None = None
+) -> int:
     """Seeds per variant for `detectable_difference` to reach `difference` (at least 2)."""
     seeds = 2
     while detectable_difference(sigma, seeds, alpha, power, sigma_b) > difference and seeds < 100_000:

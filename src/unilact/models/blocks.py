@@ -33,8 +33,14 @@ class Attention(nn.Module):
         self.qkv = nn.Linear(width, 3 * width)
         self.proj = nn.Linear(width, width)
 
-    def forward(self, x: torch.Tensor, mask: torch.Tensor | None = None, causal: bool = False,
-                cache: KVCache | None = None, layer: int = 0) -> torch.Tensor:  # fmt: skip
+    def forward(
+        self,
+        x: torch.Tensor,
+        mask: torch.Tensor | None = None,
+        causal: bool = False,
+        cache: KVCache | None = None,
+        layer: int = 0,
+    ) -> torch.Tensor:
         """mask: bool, True = may attend, broadcastable to (B, heads, T, T_keys); with `cache`, the
         keys are the cached tokens followed by x's."""
         b, t, c = x.shape  # (B, T, C)
@@ -67,8 +73,14 @@ class Block(nn.Module):
         self.attn = Attention(width, heads, dropout)
         self.mlp = MLP(width, dropout=dropout)
 
-    def forward(self, x: torch.Tensor, mask: torch.Tensor | None = None, causal: bool = False,
-                cache: KVCache | None = None, layer: int = 0) -> torch.Tensor:  # fmt: skip
+    def forward(
+        self,
+        x: torch.Tensor,
+        mask: torch.Tensor | None = None,
+        causal: bool = False,
+        cache: KVCache | None = None,
+        layer: int = 0,
+    ) -> torch.Tensor:
         x = x + self.attn(self.ln1(x), mask, causal, cache, layer)
         return x + self.mlp(self.ln2(x))
 
@@ -81,8 +93,9 @@ class Transformer(nn.Module):
         self.blocks = nn.ModuleList(Block(width, heads, dropout) for _ in range(depth))
         self.ln = nn.LayerNorm(width)
 
-    def forward(self, x: torch.Tensor, mask: torch.Tensor | None = None, causal: bool = False,
-                cache: KVCache | None = None) -> torch.Tensor:  # fmt: skip
+    def forward(
+        self, x: torch.Tensor, mask: torch.Tensor | None = None, causal: bool = False, cache: KVCache | None = None
+    ) -> torch.Tensor:
         for i, block in enumerate(self.blocks):
             x = block(x, mask, causal, cache, i)
         return self.ln(x)

@@ -83,8 +83,15 @@ class MAEEncoder(nn.Module):
         """MAE ViT-L/16 @ 224 with random weights: only to count parameters (`unilact info`)."""
         from transformers import ViTMAEConfig, ViTMAEModel
 
-        config = ViTMAEConfig(hidden_size=1024, num_hidden_layers=24, num_attention_heads=16, intermediate_size=4096,
-                              image_size=224, patch_size=16, mask_ratio=0.0)  # fmt: skip
+        config = ViTMAEConfig(
+            hidden_size=1024,
+            num_hidden_layers=24,
+            num_attention_heads=16,
+            intermediate_size=4096,
+            image_size=224,
+            patch_size=16,
+            mask_ratio=0.0,
+        )
         return cls(ViTMAEModel(config), in_chans)
 
     def train(self, mode: bool = True):
@@ -172,5 +179,7 @@ def build_encoder(cfg, in_chans: int, unloaded_ok: bool = False) -> nn.Module:
             return MAEEncoder.vit_large_unloaded(in_chans)
         raise ConfigError("lam.encoder='mae' needs lam.mae_dir (a local ViTMAE checkpoint directory)")
     if cfg.encoder == "conv":  # the policy only (PolicyConfig allows it, LAMConfig does not)
-        return ConvKeypoints(cfg.image_size, list(cfg.conv_channels), cfg.keypoints, cfg.enc_width, cfg.conv_first_kernel)
+        return ConvKeypoints(
+            cfg.image_size, list(cfg.conv_channels), cfg.keypoints, cfg.enc_width, cfg.conv_first_kernel
+        )
     return PatchViT(cfg.image_size, cfg.patch, in_chans, cfg.enc_width, cfg.enc_depth, cfg.enc_heads)

@@ -99,8 +99,16 @@ def _visual_pool(tokens: torch.Tensor, side: int, has_cls: bool) -> torch.Tensor
 class UniLACT(nn.Module):
     """The GPT policy. `latent` is None for a policy without a latent segment (actions only)."""
 
-    def __init__(self, cfg, latent: LatentSpec | None, action_dim: int, chunk: int, targets: list[str],
-                 text: TextEncoder | None = None, unloaded_ok: bool = False):  # fmt: skip
+    def __init__(
+        self,
+        cfg,
+        latent: LatentSpec | None,
+        action_dim: int,
+        chunk: int,
+        targets: list[str],
+        text: TextEncoder | None = None,
+        unloaded_ok: bool = False,
+    ):
         super().__init__()
         self.cfg, self.latent, self.action_dim, self.chunk = cfg, latent, action_dim, chunk
         self.targets = list(targets)  # every target modality with a BOS and a head
@@ -128,8 +136,9 @@ class UniLACT(nn.Module):
         n_view = 2 * cfg.keypoints if cfg.skip_input == "keypoints" else self.n_visual * w
         n_skip = w + n_view + (latent.queries * w if self.plan_codes else 0)
         self.skip_proj = nn.Linear(n_skip, h) if cfg.action_skip else None
-        self.action_mlp = nn.Sequential(nn.Linear(w + (h if cfg.action_skip else 0), h), nn.GELU(),
-                                        nn.Linear(h, h), nn.GELU())  # fmt: skip
+        self.action_mlp = nn.Sequential(
+            nn.Linear(w + (h if cfg.action_skip else 0), h), nn.GELU(), nn.Linear(h, h), nn.GELU()
+        )
         self.gripper_dim = None if cfg.gripper_dim is None else cfg.gripper_dim % action_dim
         self.arm_head = nn.Linear(h, action_dim - (self.gripper_dim is not None))
         self.gripper_head = nn.Linear(h, 1) if self.gripper_dim is not None else None
@@ -181,15 +190,18 @@ class UniLACT(nn.Module):
             vis, xy = self.image(rgb.float() / 255.0, with_xy=True)  # (B, K + 1, F), (B, K, 2)
             xy = xy.flatten(1)
         else:
-            vis = self.image(rgb.float() / 255.0) if feats is None else feats.to(self.visual_proj.weight.dtype)  # (B, V', F)
+            vis = (
+                self.image(rgb.float() / 255.0) if feats is None else feats.to(self.visual_proj.weight.dtype)
+            )  # (B, V', F)
         if self.cfg.visual_pool:
             vis = _visual_pool(vis, self.cfg.visual_pool, self.image.has_cls)
         vis = self.visual_proj(vis) + self.visual_pos
         valid = torch.cat([text_mask, torch.ones(vis.shape[:2], dtype=torch.bool, device=vis.device)], dim=1)
         return torch.cat([text, vis], dim=1), valid, xy
 
-    def skip(self, x: torch.Tensor, valid: torch.Tensor, xy: torch.Tensor | None = None,
-             plan: torch.Tensor | None = None) -> torch.Tensor | None:  # fmt: skip
+    def skip(
+        self, x: torch.Tensor, valid: torch.Tensor, xy: torch.Tensor | None = None, plan: torch.Tensor | None = None
+    ) -> torch.Tensor | None:
         """Prefix tokens (B, Lt + V, W) [or, skip_input=keypoints, their text and the raw keypoints
         xy (B, 2K)] [+ the plan's code embeddings (B, N, W), action_context=codes; None = no plan,
         zeros] -> the action MLP's direct view of them (B, h), or None."""
@@ -228,9 +240,17 @@ class UniLACT(nn.Module):
 
     # ---- training forward
 
-    def forward(self, rgb, texts, target: str | None, codes_in: torch.Tensor | None, with_actions: bool,
-                block_latents: torch.Tensor | None = None, feats: torch.Tensor | None = None,
-                plan_source: str | None = None) -> dict:  # fmt: skip
+    def forward(
+        self,
+        rgb,
+        texts,
+        target: str | None,
+        codes_in: torch.Tensor | None,
+        with_actions: bool,
+        block_latents: torch.Tensor | None = None,
+        feats: torch.Tensor | None = None,
+        plan_source: str | None = None,
+    ) -> dict:
         """One pass over a batch.
 
         target: the target modality to score (its head; BOS from `start_token`), or MULTI (every
@@ -402,5 +422,12 @@ def policy_for_preset(cfg, action_dim: int = 4, unloaded_ok: bool = True, meta: 
     spec = LatentSpec(lam.mode, lam.queries, {c: size[c] for c in codes})
     text = TextEncoder.from_config(cfg.policy, unloaded_ok=unloaded_ok)  # real weights load outside `meta`
     with torch.device("meta") if meta else contextlib.nullcontext():
-        return UniLACT(cfg.policy, spec, action_dim, cfg.data.action_chunk,
-                       spec.resolve(cfg.policy.targets, "policy.targets"), text=text, unloaded_ok=unloaded_ok)  # fmt: skip
+        return UniLACT(
+            cfg.policy,
+            spec,
+            action_dim,
+            cfg.data.action_chunk,
+            spec.resolve(cfg.policy.targets, "policy.targets"),
+            text=text,
+            unloaded_ok=unloaded_ok,
+        )

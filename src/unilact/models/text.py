@@ -101,4 +101,3 @@ class TextEncoder(nn.Module):
     def _apply(self, fn, recurse=True):  # .to(device) invalidates memoised features
         self._memo = {}
         return super()._apply(fn, recurse)
-

@@ -250,8 +250,11 @@ class UniLARN(nn.Module):
             target = resize(o_h[m], self.cfg.image_size)
             out["recon"][m] = pred
             out["mse"][m] = F.mse_loss(pred, target)
-            loss = loss + (recon_loss(pred, target, resize(o_t[m], self.cfg.image_size), self.cfg.changed_weight)
-                           if self.cfg.changed_weight else out["mse"][m])  # fmt: skip
+            loss = loss + (
+                recon_loss(pred, target, resize(o_t[m], self.cfg.image_size), self.cfg.changed_weight)
+                if self.cfg.changed_weight
+                else out["mse"][m]
+            )
         out["loss"] = loss
         return out
 

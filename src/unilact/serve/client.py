@@ -38,8 +38,14 @@ def _closed(e: ConnectionClosed) -> str:
 class PolicyClient:
     """A blocking websocket client for one policy server; `metadata` is the server's first frame."""
 
-    def __init__(self, host: str = "127.0.0.1", port: int = 8000, api_key: str | None = None,
-                 wait_s: float = 0.0, timeout_s: float | None = None):  # fmt: skip
+    def __init__(
+        self,
+        host: str = "127.0.0.1",
+        port: int = 8000,
+        api_key: str | None = None,
+        wait_s: float = 0.0,
+        timeout_s: float | None = None,
+    ):
         """`wait_s`: keep retrying a refused connection this long (the server may still be loading).
         `timeout_s`: the longest wait for one reply (None: no limit)."""
         self.uri, self.timeout_s = f"ws://{host}:{port}", timeout_s
@@ -68,8 +74,9 @@ class PolicyClient:
         try:
             message = self._ws.recv(timeout=self.timeout_s)
         except ConnectionClosed as e:
-            raise ServerError(f"{self.uri}: the server closed the connection while we waited for {what} "
-                              f"({_closed(e)})") from None  # fmt: skip
+            raise ServerError(
+                f"{self.uri}: the server closed the connection while we waited for {what} ({_closed(e)})"
+            ) from None
         except TimeoutError:
             raise ServerError(f"{self.uri}: no reply within {self.timeout_s} s while waiting for {what}") from None
         if isinstance(message, str):

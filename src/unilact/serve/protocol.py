@@ -29,8 +29,10 @@ class ProtocolError(UnilactError):
 
 def _check_dtype(dtype: np.dtype, where: str) -> np.dtype:
     if dtype.kind not in ALLOWED_KINDS or dtype.hasobject or dtype.fields is not None:
-        raise ProtocolError(f"{where}: dtype {dtype.str!r} (kind {dtype.kind!r}) is refused; "
-                            f"only bool, integer, float and fixed-width string dtypes travel")  # fmt: skip
+        raise ProtocolError(
+            f"{where}: dtype {dtype.str!r} (kind {dtype.kind!r}) is refused; "
+            f"only bool, integer, float and fixed-width string dtypes travel"
+        )
     return dtype
 
 
@@ -38,8 +40,12 @@ def _encode(obj: Any) -> Any:
     """msgpack's `default` hook: ndarrays and numpy scalars -> their extension maps."""
     if isinstance(obj, np.ndarray):
         _check_dtype(obj.dtype, "pack ndarray")
-        return {ND: True, b"data": np.ascontiguousarray(obj).tobytes(), b"dtype": obj.dtype.str,
-                b"shape": list(obj.shape)}  # fmt: skip
+        return {
+            ND: True,
+            b"data": np.ascontiguousarray(obj).tobytes(),
+            b"dtype": obj.dtype.str,
+            b"shape": list(obj.shape),
+        }
     if isinstance(obj, np.generic):
         _check_dtype(obj.dtype, "pack numpy scalar")
         return {NP: True, b"data": obj.item(), b"dtype": obj.dtype.str}
@@ -77,8 +83,9 @@ def _decode_array(obj: dict) -> np.ndarray:
         raise ProtocolError(f"ndarray map: field b'shape' must be a list of non-negative integers, got {shape!r}")
     expected = math.prod(shape) * dtype.itemsize
     if expected != len(data):
-        raise ProtocolError(f"ndarray map: shape {list(shape)} of {dtype.str} needs {expected} bytes, "
-                            f"b'data' holds {len(data)}")  # fmt: skip
+        raise ProtocolError(
+            f"ndarray map: shape {list(shape)} of {dtype.str} needs {expected} bytes, b'data' holds {len(data)}"
+        )
     return np.frombuffer(data, dtype=dtype).reshape(shape).copy()
 
 

@@ -147,10 +147,19 @@ class _Job:
 class PolicyServer:
     """The websocket server around one policy (anything with `.act(rgb, instruction)`)."""
 
-    def __init__(self, policy, host: str = DEFAULT_HOST, port: int = 8000, api_key: str | None = None,
-                 image_key: str = IMAGE_KEY, prompt_key: str = PROMPT_KEY,
-                 max_message_bytes: int | None = DEFAULT_MAX_MESSAGE_BYTES, metadata: dict | None = None,
-                 max_batch: int = 1, allow_no_auth: bool = False):  # fmt: skip
+    def __init__(
+        self,
+        policy,
+        host: str = DEFAULT_HOST,
+        port: int = 8000,
+        api_key: str | None = None,
+        image_key: str = IMAGE_KEY,
+        prompt_key: str = PROMPT_KEY,
+        max_message_bytes: int | None = DEFAULT_MAX_MESSAGE_BYTES,
+        metadata: dict | None = None,
+        max_batch: int = 1,
+        allow_no_auth: bool = False,
+    ):
         if max_batch < 1:
             raise UnilactError(f"serve: max_batch must be >= 1, got {max_batch}")
         check_exposure(host, api_key, allow_no_auth)
@@ -174,8 +183,14 @@ class PolicyServer:
         worker = asyncio.create_task(self._batch_worker(queue, executor))
         self._queue = queue
         try:
-            async with ws_serve(self._handle, self.host, self.port, process_request=self._process_request,
-                                compression=None, max_size=self.max_message_bytes) as server:  # fmt: skip
+            async with ws_serve(
+                self._handle,
+                self.host,
+                self.port,
+                process_request=self._process_request,
+                compression=None,
+                max_size=self.max_message_bytes,
+            ) as server:
                 self.port = server.sockets[0].getsockname()[1]
                 log.info("serving the policy on ws://%s:%d (GET /healthz)", self.host, self.port)
                 if ready is not None:
@@ -314,18 +329,31 @@ class PolicyServer:
             if len(jobs) == 1:  # exactly the call an in-process caller makes
                 out = np.asarray(self.policy.act(jobs[0].rgb, jobs[0].prompt), dtype=np.float32)[None]
             else:
-                out = np.asarray(self.policy.act(np.stack([j.rgb for j in jobs]), [j.prompt for j in jobs]),
-                                 dtype=np.float32)  # fmt: skip
+                out = np.asarray(
+                    self.policy.act(np.stack([j.rgb for j in jobs]), [j.prompt for j in jobs]), dtype=np.float32
+                )
         ms = (time.perf_counter() - start) * 1e3
         if out.ndim != 3 or len(out) != len(jobs):
-            raise UnilactError(f"policy.act returned shape {out.shape[1:] if len(jobs) == 1 else out.shape}; "
-                               f"expected (chunk, action_dim) per frame")  # fmt: skip
+            raise UnilactError(
+                f"policy.act returned shape {out.shape[1:] if len(jobs) == 1 else out.shape}; "
+                f"expected (chunk, action_dim) per frame"
+            )
         return list(out), ms
 
 
-def serve(policy, host: str = DEFAULT_HOST, port: int = 8000, api_key: str | None = None, image_key: str = IMAGE_KEY,
-          prompt_key: str = PROMPT_KEY, max_message_bytes: int | None = DEFAULT_MAX_MESSAGE_BYTES,
-          metadata: dict | None = None, max_batch: int = 1, allow_no_auth: bool = False) -> None:  # fmt: skip
+def serve(
+    policy,
+    host: str = DEFAULT_HOST,
+    port: int = 8000,
+    api_key: str | None = None,
+    image_key: str = IMAGE_KEY,
+    prompt_key: str = PROMPT_KEY,
+    max_message_bytes: int | None = DEFAULT_MAX_MESSAGE_BYTES,
+    metadata: dict | None = None,
+    max_batch: int = 1,
+    allow_no_auth: bool = False,
+) -> None:
     """Serve `policy` on ws://host:port until Ctrl-C (see the module docstring for the protocol)."""
-    PolicyServer(policy, host, port, api_key, image_key, prompt_key, max_message_bytes, metadata, max_batch,
-                 allow_no_auth).run()  # fmt: skip
+    PolicyServer(
+        policy, host, port, api_key, image_key, prompt_key, max_message_bytes, metadata, max_batch, allow_no_auth
+    ).run()

@@ -155,8 +155,13 @@ def _run_slot(slot: Slot) -> dict:
             role=slot.role,
             index=slot.index,
         )
-        meta = {"layout_seed": seed, "attempts": attempt + 1, "success_step": first_success, "steps": steps,
-                "behaviour": behaviour(cfg, slot.role)}  # fmt: skip
+        meta = {
+            "layout_seed": seed,
+            "attempts": attempt + 1,
+            "success_step": first_success,
+            "steps": steps,
+            "behaviour": behaviour(cfg, slot.role),
+        }
         writer.write_episode(slot.index, ep, meta)
         return {
             "slot": slot.index,

@@ -88,8 +88,9 @@ def balanced_order(members: list[np.ndarray], rng: np.random.Generator) -> np.nd
     return rng.permutation(np.concatenate(out))
 
 
-def batch_indices(n: int, step: int, micro: int, cfg: TrainConfig, rank: int, world: int,
-                  members: list[np.ndarray] | None = None) -> np.ndarray:  # fmt: skip
+def batch_indices(
+    n: int, step: int, micro: int, cfg: TrainConfig, rank: int, world: int, members: list[np.ndarray] | None = None
+) -> np.ndarray:
     """This rank's sample indices for micro-batch `micro` of optimiser step `step`.
 
     Epoch e is a permutation of range(n) drawn from (seed, e), or with `members` (each task's
@@ -264,7 +265,9 @@ def warn_if_bf16_is_emulated(device: torch.device, precision: str) -> bool:
     log.warning(
         "precision=bf16 on a CPU without bf16 kernels (torch reports %s): autocast emulates bf16 here, "
         "about 10x slower than fp32; pass SECTION.precision=fp32 (lam_train, pretrain or finetune) unless you "
-        "want bf16's numerics", torch.backends.cpu.get_cpu_capability())
+        "want bf16's numerics",
+        torch.backends.cpu.get_cpu_capability(),
+    )
     return True
 
 
@@ -314,8 +317,14 @@ def train(
     metrics = MetricsLog(run_dir, step)
     autocast = torch.autocast(device.type, dtype=torch.bfloat16, enabled=cfg.precision == "bf16")
     warn_if_bf16_is_emulated(device, cfg.precision)
-    bar = tqdm(total=cfg.steps, initial=step, desc=run_dir.name, unit="step", disable=not (progress and is_main()),
-               dynamic_ncols=True)  # fmt: skip
+    bar = tqdm(
+        total=cfg.steps,
+        initial=step,
+        desc=run_dir.name,
+        unit="step",
+        disable=not (progress and is_main()),
+        dynamic_ncols=True,
+    )
     t0, seen = time.perf_counter(), 0
     members = group_members(dataset.sample_tasks()) if cfg.task_balance else None  # each task's samples
     while step < cfg.steps:
@@ -345,8 +354,15 @@ def train(
         bar.update(1)
         if step % cfg.log_every == 0 or step == cfg.steps:
             rate = seen / (time.perf_counter() - t0)
-            metrics.write(step, {**{f"train/{k}": v for k, v in logs_acc.items()}, "train/lr": lr_at(step - 1, cfg),
-                                 "train/grad_norm": float(grad_norm), "train/samples_per_s": rate})  # fmt: skip
+            metrics.write(
+                step,
+                {
+                    **{f"train/{k}": v for k, v in logs_acc.items()},
+                    "train/lr": lr_at(step - 1, cfg),
+                    "train/grad_norm": float(grad_norm),
+                    "train/samples_per_s": rate,
+                },
+            )
             bar.set_postfix(loss=f"{logs_acc.get('loss', float('nan')):.4f}", sps=f"{rate:.0f}")
         if evaluate and (step % cfg.eval_every == 0 or step == cfg.steps):
             model.eval()

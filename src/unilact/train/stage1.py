@@ -95,38 +95,74 @@ def train_lam(
     train_set, val_set = pair_sets(cache, h, train_eps, val_eps, cfg.data, features, cfg.lam_train.seed)
     if len(train_set) == 0:
         raise UnilactError(f"{dataset}: no (o_t, o_t+H) pairs with H={h}; episodes are too short")
-    meta = {"frame_offset": h, "fps": cache.fps, "dataset": str(Path(dataset).resolve()),
-            "dataset_fingerprint": content_fingerprint(dataset),
-            "cache": str(cache.path), "data": dataclasses.asdict(cfg.data), "train_episodes": train_eps,
-            "val_episodes": val_eps, "preset": cfg.preset, "seed": cfg.lam_train.seed}  # fmt: skip
+    meta = {
+        "frame_offset": h,
+        "fps": cache.fps,
+        "dataset": str(Path(dataset).resolve()),
+        "dataset_fingerprint": content_fingerprint(dataset),
+        "cache": str(cache.path),
+        "data": dataclasses.asdict(cfg.data),
+        "train_episodes": train_eps,
+        "val_episodes": val_eps,
+        "preset": cfg.preset,
+        "seed": cfg.lam_train.seed,
+    }
     eval_idx = np.linspace(0, len(val_set) - 1, min(cfg.lam_train.eval_samples, len(val_set))).astype(int)
 
     def evaluate(m, step):
         return latent_metrics(m, val_set, eval_idx)
 
-    train(model, train_set, cfg.lam_train, out, lam_step_loss, evaluate=evaluate,
-          on_save=lambda m, step: save_lam(m, out, {**meta, "step": step}), progress=progress,
-          stop_after=stop_after)  # fmt: skip
+    train(
+        model,
+        train_set,
+        cfg.lam_train,
+        out,
+        lam_step_loss,
+        evaluate=evaluate,
+        on_save=lambda m, step: save_lam(m, out, {**meta, "step": step}),
+        progress=progress,
+        stop_after=stop_after,
+    )
     if is_main() and stop_after is None:
         probe_set = pair_sets(cache, h, train_eps, val_eps, cfg.data, features, cfg.lam_train.seed, augment=False)[0]
-        write_lam_report(model.eval(), out, probe_set, val_set, eval_idx, meta,
-                         probe_max=min(PROBE_MAX, 8 * cfg.lam_train.eval_samples))  # fmt: skip
+        write_lam_report(
+            model.eval(),
+            out,
+            probe_set,
+            val_set,
+            eval_idx,
+            meta,
+            probe_max=min(PROBE_MAX, 8 * cfg.lam_train.eval_samples),
+        )
     return out
 
 
-def pair_sets(cache: FrameCache, h: int, train_eps: list, val_eps: list, data: DataConfig, features: dict | None,
-              seed: int, augment: bool = True) -> tuple[PairWindows, PairWindows]:  # fmt: skip
+def pair_sets(
+    cache: FrameCache,
+    h: int,
+    train_eps: list,
+    val_eps: list,
+    data: DataConfig,
+    features: dict | None,
+    seed: int,
+    augment: bool = True,
+) -> tuple[PairWindows, PairWindows]:
     """(training, held-out) (o_t, o_t+H) windows; the training ones random-shifted (`data.augment_shift`)
     when `augment` and no frozen features are read; the held-out ones fall back to the training
     episodes when none is held out or every held-out episode is shorter than H."""
     shift = data.augment_shift if augment and not features else 0
-    train_set = PairWindows(cache, h, episodes=train_eps, shift=shift, seed=seed,
-                            invalid_fill=data.depth_invalid_fill, features=features)  # fmt: skip
-    val_set = PairWindows(cache, h, episodes=val_eps or train_eps, invalid_fill=data.depth_invalid_fill,
-                          features=features)  # fmt: skip
+    train_set = PairWindows(
+        cache, h, episodes=train_eps, shift=shift, seed=seed, invalid_fill=data.depth_invalid_fill, features=features
+    )
+    val_set = PairWindows(
+        cache, h, episodes=val_eps or train_eps, invalid_fill=data.depth_invalid_fill, features=features
+    )
     if len(val_set) == 0:
-        log.warning("the held-out episodes %s have no (o_t, o_t+H) pairs at H=%d; stage 1 evaluates on training pairs",
-                    val_eps, h)  # fmt: skip
+        log.warning(
+            "the held-out episodes %s have no (o_t, o_t+H) pairs at H=%d; stage 1 evaluates on training pairs",
+            val_eps,
+            h,
+        )
         val_set = PairWindows(cache, h, episodes=train_eps, invalid_fill=data.depth_invalid_fill, features=features)
     return train_set, val_set
 
@@ -140,12 +176,21 @@ def report_lam(run: str | Path, progress: bool = True) -> Path:
     data = DataConfig(**meta["data"])
     cache = build_cache(meta["dataset"], None, data, progress=progress)
     features = lam_features(cache, model, cfg, progress)
-    train_set, val_set = pair_sets(cache, meta["frame_offset"], meta["train_episodes"], meta["val_episodes"], data,
-                                   features, meta["seed"], augment=False)  # fmt: skip
+    train_set, val_set = pair_sets(
+        cache,
+        meta["frame_offset"],
+        meta["train_episodes"],
+        meta["val_episodes"],
+        data,
+        features,
+        meta["seed"],
+        augment=False,
+    )
     n = min(cfg.lam_train.eval_samples, len(val_set))
     eval_idx = np.linspace(0, len(val_set) - 1, n).astype(int)
-    return write_lam_report(model, run, train_set, val_set, eval_idx, meta,
-                            probe_max=min(PROBE_MAX, 8 * cfg.lam_train.eval_samples))  # fmt: skip
+    return write_lam_report(
+        model, run, train_set, val_set, eval_idx, meta, probe_max=min(PROBE_MAX, 8 * cfg.lam_train.eval_samples)
+    )
 
 
 def _run_config(run: Path) -> Config:
@@ -166,8 +211,15 @@ def lam_features(cache: FrameCache, model: UniLARN, cfg: Config, progress: bool)
 
     encoder = model.idm[model.modalities[0]].encoder  # one frozen MAE for RGB and depth
     log.info("stage 1 reads precomputed %s features (no random-shift augmentation)", cfg.lam.mae_dir)
-    return shared_features(cache, encoder, cfg.lam.mae_dir, model.modalities, cfg.data.depth_invalid_fill, progress,
-                           device=setup_distributed()[2])  # fmt: skip
+    return shared_features(
+        cache,
+        encoder,
+        cfg.lam.mae_dir,
+        model.modalities,
+        cfg.data.depth_invalid_fill,
+        progress,
+        device=setup_distributed()[2],
+    )
 
 
 # ---------------------------------------------------------------- labelling
@@ -187,8 +239,9 @@ def default_label_set(lam_run: str | Path) -> str:
     return f"{run.name}-{hashlib.sha1(str(run).encode()).hexdigest()[:6]}"
 
 
-def ensure_labels(lam_run: str | Path, dataset: str | Path, progress: bool = True,
-                  data: DataConfig | None = None) -> tuple[FrameCache, str]:  # fmt: skip
+def ensure_labels(
+    lam_run: str | Path, dataset: str | Path, progress: bool = True, data: DataConfig | None = None
+) -> tuple[FrameCache, str]:
     """The dataset's cache with up-to-date labels of `lam_run` (labelled now if missing or stale).
     `data`: the settings to label it with (default: the LAM's own, for its own dataset; another
     dataset's are `stage2.lam_data`'s)."""
@@ -210,8 +263,14 @@ def label_offset(meta: dict, fps: float) -> int:
 
 
 @torch.no_grad()
-def label_dataset(lam_run: str | Path, dataset: str | Path, batch_size: int = 64, progress: bool = True,
-                  label_set: str | None = None, data: DataConfig | None = None) -> FrameCache:  # fmt: skip
+def label_dataset(
+    lam_run: str | Path,
+    dataset: str | Path,
+    batch_size: int = 64,
+    progress: bool = True,
+    label_set: str | None = None,
+    data: DataConfig | None = None,
+) -> FrameCache:
     """Run the frozen LAM once over every (t, t+H) of `dataset` (H: `label_offset`); store its
     z_<code> labels in the cache as label set `label_set` (default: `default_label_set(lam_run)`).
     `data`: the settings to cache the dataset with (default: the LAM's own). With `data.feature_cache`
@@ -237,14 +296,25 @@ def label_dataset(lam_run: str | Path, dataset: str | Path, batch_size: int = 64
         frames = pairs.index[start : start + len(idx)]
         for code, c in codes.items():
             labels[code][frames] = c.numpy()
-    info = {"lam": str(Path(lam_run).resolve()), "mode": model.cfg.mode, "frame_offset": h,
-            "queries": model.cfg.queries, "codebook_size": model.cfg.codebook_size,
-            "unified_codebook_size": model.cfg.unified_codebook_size}  # fmt: skip
+    info = {
+        "lam": str(Path(lam_run).resolve()),
+        "mode": model.cfg.mode,
+        "frame_offset": h,
+        "queries": model.cfg.queries,
+        "codebook_size": model.cfg.codebook_size,
+        "unified_codebook_size": model.cfg.unified_codebook_size,
+    }
     set_json = cache.path / "labels" / name / "set.json"
     set_json.unlink(missing_ok=True)  # incomplete until every array is written
     for code, arr in labels.items():
         cache.write_labels(f"{name}/z_{code}", arr, info)
-    write_json_atomic(set_json, {**info, "codes": [f"z_{c}" for c in model.code_names],
-                                 "lam_fingerprint": lam_fingerprint(lam_run),
-                                 "fingerprint": cache.manifest["source_fingerprint"]})  # fmt: skip
+    write_json_atomic(
+        set_json,
+        {
+            **info,
+            "codes": [f"z_{c}" for c in model.code_names],
+            "lam_fingerprint": lam_fingerprint(lam_run),
+            "fingerprint": cache.manifest["source_fingerprint"],
+        },
+    )
     return FrameCache(cache.path)

@@ -41,8 +41,14 @@ def batch_codes(batch: dict, label_set: str, code: str) -> torch.Tensor:
     return batch["targets"][f"{label_set}/z_{code}"]
 
 
-def latent_loss(model, batch: dict, label_set: str, target: str, with_actions: bool = False,
-                block_latents: torch.Tensor | None = None) -> tuple[torch.Tensor, dict, dict]:  # fmt: skip
+def latent_loss(
+    model,
+    batch: dict,
+    label_set: str,
+    target: str,
+    with_actions: bool = False,
+    block_latents: torch.Tensor | None = None,
+) -> tuple[torch.Tensor, dict, dict]:
     """Cross-entropy of the target tokens (teacher forced on the input codes) -> (loss, logs, out).
 
     Samples without labels (stage 3 keeps the last H frames of a demo, which have none: code -1)
@@ -52,8 +58,9 @@ def latent_loss(model, batch: dict, label_set: str, target: str, with_actions: b
     m = core(model)
     code_in = m.input_code(m.targets[0] if target == MULTI else target)
     codes_in = batch_codes(batch, label_set, code_in).clamp(min=0)
-    out = model(batch["rgb"], batch["instruction"], target, codes_in, with_actions, block_latents,
-                batch.get("feat_rgb"))  # fmt: skip
+    out = model(
+        batch["rgb"], batch["instruction"], target, codes_in, with_actions, block_latents, batch.get("feat_rgb")
+    )
     loss, logs = 0.0, {}
     for t, logits in out["logits"].items():
         y = batch_codes(batch, label_set, TARGET_CODE[t])  # (B, N), -1 = no label
@@ -94,9 +101,18 @@ def save_policy(model: UniLACT, run: Path, meta: dict) -> None:
     with atomic_path(run / "model.safetensors") as tmp:
         save_file(state, str(tmp))
     latent = dataclasses.asdict(model.latent) if model.latent is not None else None
-    write_json_atomic(run / "config.json", {
-        "type": "unilact_policy", "policy": dataclasses.asdict(model.cfg), "latent": latent,
-        "action_dim": model.action_dim, "chunk": model.chunk, "targets": model.targets, **meta})  # fmt: skip
+    write_json_atomic(
+        run / "config.json",
+        {
+            "type": "unilact_policy",
+            "policy": dataclasses.asdict(model.cfg),
+            "latent": latent,
+            "action_dim": model.action_dim,
+            "chunk": model.chunk,
+            "targets": model.targets,
+            **meta,
+        },
+    )
 
 
 def read_policy_meta(run: str | Path) -> dict:
@@ -126,8 +142,10 @@ def load_weights(model: UniLACT, run: str | Path, strict: bool = True, leave_out
     bad = [k for k in state if k in own and state[k].shape != own[k].shape]
     missing = [k for k in own if k not in state]
     if unexpected or bad or (strict and missing):
-        raise ConfigError(f"{path}: does not fit this policy (missing {missing[:4]}, unexpected {unexpected[:4]}, "
-                          f"wrong shape {bad[:4]})")  # fmt: skip
+        raise ConfigError(
+            f"{path}: does not fit this policy (missing {missing[:4]}, unexpected {unexpected[:4]}, "
+            f"wrong shape {bad[:4]})"
+        )
     model.load_state_dict(state, strict=False)
     return missing
 
@@ -142,8 +160,15 @@ def load_policy(run: str | Path, device: str = "cpu") -> tuple[UniLACT, dict]:
 # ---------------------------------------------------------------- training
 
 
-def policy_data(cache: FrameCache, cfg: Config, section: str, roles, labels: list[str], features: dict | None = None,
-                require_labels: bool = True):  # fmt: skip
+def policy_data(
+    cache: FrameCache,
+    cfg: Config,
+    section: str,
+    roles,
+    labels: list[str],
+    features: dict | None = None,
+    require_labels: bool = True,
+):
     """(train windows, held-out windows, train episodes, held-out episodes, evaluation indices)
     over the dataset's one split (`data.holdout`); with `features` (precomputed frozen-encoder
     rows) the training and held-out windows carry them, unshifted; `require_labels=False` keeps the frames
@@ -154,15 +179,39 @@ def policy_data(cache: FrameCache, cfg: Config, section: str, roles, labels: lis
     train_eps, val_eps = (keep_tasks(cache, eps, tcfg.tasks) for eps in (train_eps, val_eps))
     if not train_eps:
         raise UnilactError(f"{cache.path}: no episodes with role {'/'.join(roles)} for {section}")
-    train_set = PolicyWindows(cache, cfg.data.action_chunk, roles=roles, episodes=train_eps, labels=labels,
-                              shift=0 if features else cfg.data.augment_shift, seed=tcfg.seed,
-                              features=features, require_labels=require_labels)  # fmt: skip
-    val_set = PolicyWindows(cache, cfg.data.action_chunk, roles=roles, episodes=val_eps or train_eps, labels=labels,
-                            features=features, require_labels=require_labels)  # fmt: skip
+    train_set = PolicyWindows(
+        cache,
+        cfg.data.action_chunk,
+        roles=roles,
+        episodes=train_eps,
+        labels=labels,
+        shift=0 if features else cfg.data.augment_shift,
+        seed=tcfg.seed,
+        features=features,
+        require_labels=require_labels,
+    )
+    val_set = PolicyWindows(
+        cache,
+        cfg.data.action_chunk,
+        roles=roles,
+        episodes=val_eps or train_eps,
+        labels=labels,
+        features=features,
+        require_labels=require_labels,
+    )
     if len(val_set) == 0:  # every held-out episode too short for a labelled frame: as if none were held out
-        log.warning("the held-out episodes %s have no labelled frames; %s evaluates on training frames", val_eps, section)
-        val_set = PolicyWindows(cache, cfg.data.action_chunk, roles=roles, episodes=train_eps, labels=labels,
-                                features=features, require_labels=require_labels)  # fmt: skip
+        log.warning(
+            "the held-out episodes %s have no labelled frames; %s evaluates on training frames", val_eps, section
+        )
+        val_set = PolicyWindows(
+            cache,
+            cfg.data.action_chunk,
+            roles=roles,
+            episodes=train_eps,
+            labels=labels,
+            features=features,
+            require_labels=require_labels,
+        )
     if len(train_set) == 0:
         raise UnilactError(f"{cache.path}: no labelled frames for {section}; run `unilact label` first")
     idx = np.linspace(0, len(val_set) - 1, min(tcfg.eval_samples, len(val_set))).astype(int)
@@ -176,8 +225,9 @@ def policy_features(cache: FrameCache, model: UniLACT, cfg: Config, progress: bo
     from unilact.data.features import shared_features
 
     log.info("stage 2 reads precomputed %s features (no random-shift augmentation)", cfg.policy.mae_dir)
-    return shared_features(cache, model.image, cfg.policy.mae_dir, ["rgb"], progress=progress,
-                           device=setup_distributed()[2])
+    return shared_features(
+        cache, model.image, cfg.policy.mae_dir, ["rgb"], progress=progress, device=setup_distributed()[2]
+    )
 
 
 def same_dataset(info: dict, dataset: str | Path) -> bool:
@@ -211,13 +261,23 @@ def lam_data(cfg: Config, lam_run: str | Path, dataset: str | Path) -> DataConfi
     meta = json.loads(path.read_text())
     used = DataConfig(**meta["data"])
     if same_dataset(meta, dataset):
-        require_same("data", cfg.data, used, DataConfig.LAM_KEYS,
-                     f"stages 2-3 read the cache and labels of the LAM run {lam_run}, made with its data settings; "
-                     "use those, or train a LAM with these")  # fmt: skip
+        require_same(
+            "data",
+            cfg.data,
+            used,
+            DataConfig.LAM_KEYS,
+            f"stages 2-3 read the cache and labels of the LAM run {lam_run}, made with its data settings; "
+            "use those, or train a LAM with these",
+        )
         return None
-    require_same("data", cfg.data, used, DataConfig.LAM_FRAME_KEYS,
-                 f"the LAM run {lam_run} was trained on {meta.get('dataset')} with these frame settings, and "
-                 f"labels {dataset} only with the same ones")  # fmt: skip
+    require_same(
+        "data",
+        cfg.data,
+        used,
+        DataConfig.LAM_FRAME_KEYS,
+        f"the LAM run {lam_run} was trained on {meta.get('dataset')} with these frame settings, and "
+        f"labels {dataset} only with the same ones",
+    )
     return dataclasses.replace(used, rgb_key=cfg.data.rgb_key, depth_key=cfg.data.depth_key)
 
 
@@ -230,10 +290,16 @@ def check_offset(cfg: Config, lam_run: str | Path, fps: float) -> None:
     want, used = cfg.data.offset_frames(fps), label_offset(meta, fps)
     if want != used:
         lam = meta["data"]
-        span = f"frame_offset_s={lam['frame_offset_s']}" if lam.get("frame_offset_s") else f"frame_offset={lam['frame_offset']}"
-        raise ConfigError(f"data.frame_offset={cfg.data.frame_offset}, frame_offset_s={cfg.data.frame_offset_s} give "
-                          f"H = {want} frames at this dataset's {fps:g} fps, but the LAM run {lam_run} ({span}, "
-                          f"trained at {meta['fps']:g} fps) labels it at H = {used}; set H to {used} frames")  # fmt: skip
+        span = (
+            f"frame_offset_s={lam['frame_offset_s']}"
+            if lam.get("frame_offset_s")
+            else f"frame_offset={lam['frame_offset']}"
+        )
+        raise ConfigError(
+            f"data.frame_offset={cfg.data.frame_offset}, frame_offset_s={cfg.data.frame_offset_s} give "
+            f"H = {want} frames at this dataset's {fps:g} fps, but the LAM run {lam_run} ({span}, "
+            f"trained at {meta['fps']:g} fps) labels it at H = {used}; set H to {used} frames"
+        )
 
 
 def labelled_cache(lam_run: str | Path, dataset: str | Path, progress: bool, cfg: Config) -> tuple[FrameCache, str]:
@@ -253,8 +319,9 @@ def labelled_cache(lam_run: str | Path, dataset: str | Path, progress: bool, cfg
     return cache, name
 
 
-def pretrain_step_loss(m, batch: dict, step: int, label_set: str, targets: list[str],
-                       task: str) -> tuple[torch.Tensor, dict]:  # fmt: skip
+def pretrain_step_loss(
+    m, batch: dict, step: int, label_set: str, targets: list[str], task: str
+) -> tuple[torch.Tensor, dict]:
     """Stage 2's loss of one step: the latent loss of one target in turn, or of the shared `multi`
     start token when `task` is multi. `m` may be DDP-wrapped or compiled."""
     target = MULTI if task == MULTI else targets[step % len(targets)]
@@ -262,8 +329,14 @@ def pretrain_step_loss(m, batch: dict, step: int, label_set: str, targets: list[
     return loss, {"loss": loss.item(), **logs}
 
 
-def pretrain(lam_run: str | Path, dataset: str | Path, out: str | Path, cfg: Config, progress: bool = True,
-             stop_after: int | None = None) -> Path:  # fmt: skip
+def pretrain(
+    lam_run: str | Path,
+    dataset: str | Path,
+    out: str | Path,
+    cfg: Config,
+    progress: bool = True,
+    stop_after: int | None = None,
+) -> Path:
     """Stage 2 into run directory `out` (resumed when it holds a checkpoint) -> out."""
     out = Path(out)
     cfg.pretrain.refuse_demo_budget("pretrain")
@@ -277,27 +350,44 @@ def pretrain(lam_run: str | Path, dataset: str | Path, out: str | Path, cfg: Con
     torch.manual_seed(cfg.pretrain.seed)
     model = UniLACT(cfg.policy, spec, cache.actions.shape[1], cfg.data.action_chunk, targets)
     features = policy_features(cache, model, cfg, progress)
-    train_set, val_set, train_eps, val_eps, eval_idx = policy_data(cache, cfg, "pretrain", ("video", "demo"), labels,
-                                                                   features)  # fmt: skip
+    train_set, val_set, train_eps, val_eps, eval_idx = policy_data(
+        cache, cfg, "pretrain", ("video", "demo"), labels, features
+    )
     if is_main():  # after every check against the LAM and the dataset: a refused run leaves no run folder behind
         prepare_run_dir(out, cfg, ("policy", "pretrain", "data"))
-    meta = {"stage": "pretrain", "lam": str(Path(lam_run).resolve()), "label_set": label_set,
-            "dataset": str(Path(dataset).resolve()), "dataset_fingerprint": content_fingerprint(dataset),
-            "camera": training_camera(dataset),
-            "data": dataclasses.asdict(cfg.data), "resolution": cache.resolution,
-            "train_episodes": train_eps, "val_episodes": val_eps, "preset": cfg.preset, "seed": cfg.pretrain.seed}  # fmt: skip
+    meta = {
+        "stage": "pretrain",
+        "lam": str(Path(lam_run).resolve()),
+        "label_set": label_set,
+        "dataset": str(Path(dataset).resolve()),
+        "dataset_fingerprint": content_fingerprint(dataset),
+        "camera": training_camera(dataset),
+        "data": dataclasses.asdict(cfg.data),
+        "resolution": cache.resolution,
+        "train_episodes": train_eps,
+        "val_episodes": val_eps,
+        "preset": cfg.preset,
+        "seed": cfg.pretrain.seed,
+    }
 
     def step_loss(m, batch, step):
         return pretrain_step_loss(m, batch, step, label_set, targets, cfg.policy.task)
 
-    train(model, train_set, cfg.pretrain, out, step_loss,
-          evaluate=lambda m, step: latent_accuracy(m, val_set, eval_idx, label_set),
-          on_save=lambda m, step: save_policy(m, out, {**meta, "step": step}), progress=progress,
-          stop_after=stop_after, find_unused=True)  # fmt: skip
+    train(
+        model,
+        train_set,
+        cfg.pretrain,
+        out,
+        step_loss,
+        evaluate=lambda m, step: latent_accuracy(m, val_set, eval_idx, label_set),
+        on_save=lambda m, step: save_policy(m, out, {**meta, "step": step}),
+        progress=progress,
+        stop_after=stop_after,
+        find_unused=True,
+    )
     if is_main() and stop_after is None:
         from unilact.eval.policy_report import majority_accuracy, write_policy_report
 
         base = {t: majority_accuracy(val_set, f"{label_set}/z_{TARGET_CODE[t]}") for t in targets}
         write_policy_report(out, "Stage 2: latent pretraining", {**meta, "step": cfg.pretrain.steps}, base)
     return out
-

@@ -46,8 +46,9 @@ MIN_STD = 1e-3  # arm dims that never move are scaled by this, not by ~0
 
 def arm_stats(cache, episodes: list[int], gripper_dim: int | None) -> tuple[np.ndarray, np.ndarray]:
     """Mean / std of the arm action dims over the given episodes' frames."""
-    acts = np.concatenate([cache.actions[e["start"] : e["start"] + e["length"]]
-                           for e in (cache.episodes[i] for i in episodes)])  # fmt: skip
+    acts = np.concatenate(
+        [cache.actions[e["start"] : e["start"] + e["length"]] for e in (cache.episodes[i] for i in episodes)]
+    )
     if gripper_dim is not None:
         acts = np.delete(acts, gripper_dim % acts.shape[1], axis=1)
     return acts.mean(0), np.maximum(acts.std(0), MIN_STD)
@@ -130,8 +131,10 @@ def check_held_out_unseen(val_eps: list[int], lam_run, init, dataset: str | Path
             continue
         seen = sorted(set(val_eps) & set(info.get("train_episodes", [])))
         if seen:
-            raise UnilactError(f"{meta}: the {what} run trained on episodes {seen[:8]} that stage 3 holds out; "
-                               "it predates the one split per dataset (data.holdout, data.split_seed): retrain it")  # fmt: skip
+            raise UnilactError(
+                f"{meta}: the {what} run trained on episodes {seen[:8]} that stage 3 holds out; "
+                "it predates the one split per dataset (data.holdout, data.split_seed): retrain it"
+            )
 
 
 def new_action_head(init_meta: dict, model: UniLACT) -> bool:
@@ -141,27 +144,44 @@ def new_action_head(init_meta: dict, model: UniLACT) -> bool:
     fine-tuning setting (`FINETUNE_ONLY`)."""
     g = init_meta["policy"].get("gripper_dim", -1)
     init_gripper = None if g is None else g % init_meta["action_dim"]
-    return (init_meta["action_dim"], init_meta["chunk"], init_gripper) != (model.action_dim, model.chunk,
-                                                                           model.gripper_dim)  # fmt: skip
+    return (init_meta["action_dim"], init_meta["chunk"], init_gripper) != (
+        model.action_dim,
+        model.chunk,
+        model.gripper_dim,
+    )
 
 
 def finetune_targets(model: UniLACT) -> list[str]:
     return model.latent.resolve(model.cfg.finetune_targets, "policy.finetune_targets") if model.latent else []
 
 
-def finetune(dataset: str | Path, out: str | Path, cfg: Config, init: str | Path | None = None,
-             lam_run: str | Path | None = None, progress: bool = True, stop_after: int | None = None) -> Path:  # fmt: skip
+def finetune(
+    dataset: str | Path,
+    out: str | Path,
+    cfg: Config,
+    init: str | Path | None = None,
+    lam_run: str | Path | None = None,
+    progress: bool = True,
+    stop_after: int | None = None,
+) -> Path:
     """Stage 3 into run directory `out` (resumed when it holds a checkpoint) -> out."""
     out = Path(out)
     init_meta = read_policy_meta(init) if init else None
     if init_meta is not None:
         if lam_run and Path(lam_run).resolve() != Path(init_meta["lam"]):
-            raise ConfigError(f"--lam {lam_run} differs from the LAM the --init run was pretrained on ({init_meta['lam']})")
+            raise ConfigError(
+                f"--lam {lam_run} differs from the LAM the --init run was pretrained on ({init_meta['lam']})"
+            )
         lam_run = init_meta["lam"]
         pretrained = PolicyConfig(**init_meta["policy"])
-        require_same("policy", cfg.policy, pretrained, [k for k in dataclasses.asdict(pretrained) if k not in FINETUNE_ONLY],
-                     f"the architecture comes from the --init run {init}; only {', '.join(sorted(FINETUNE_ONLY))} "
-                     "may change in fine-tuning")  # fmt: skip
+        require_same(
+            "policy",
+            cfg.policy,
+            pretrained,
+            [k for k in dataclasses.asdict(pretrained) if k not in FINETUNE_ONLY],
+            f"the architecture comes from the --init run {init}; only {', '.join(sorted(FINETUNE_ONLY))} "
+            "may change in fine-tuning",
+        )
         keep = {k: v for k, v in dataclasses.asdict(cfg.policy).items() if k in FINETUNE_ONLY}
         cfg = dataclasses.replace(cfg, policy=dataclasses.replace(pretrained, **keep))
     if lam_run is not None:
@@ -171,8 +191,9 @@ def finetune(dataset: str | Path, out: str | Path, cfg: Config, init: str | Path
         cache = build_cache(dataset, None, cfg.data, progress=progress and is_main())
         label_set, spec = None, None
     labels = [f"{label_set}/z_{c}" for c in spec.sizes] if spec else []
-    train_set, val_set, train_eps, val_eps, eval_idx = policy_data(cache, cfg, "finetune", ("demo",), labels,
-                                                                   require_labels=False)  # fmt: skip
+    train_set, val_set, train_eps, val_eps, eval_idx = policy_data(
+        cache, cfg, "finetune", ("demo",), labels, require_labels=False
+    )
     check_held_out_unseen(val_eps, lam_run, init, dataset)
     if not any(cache.episodes[i]["has_actions"] for i in train_eps):
         raise UnilactError(f"{dataset}: the demo episodes carry no actions; nothing to fine-tune on")
@@ -183,38 +204,65 @@ def finetune(dataset: str | Path, out: str | Path, cfg: Config, init: str | Path
     # heads: the --init run's, plus any fine-tuning target it was not pretrained on (fresh head)
     targets = list(init_meta["targets"]) if init_meta is not None else []
     targets += [t for t in wanted if t not in targets]
-    model = UniLACT(cfg.policy, spec, cache.actions.shape[1], cfg.data.action_chunk,
-                    targets or ([spec.primary] if spec else []))
+    model = UniLACT(
+        cfg.policy, spec, cache.actions.shape[1], cfg.data.action_chunk, targets or ([spec.primary] if spec else [])
+    )
     if init_meta is not None:
         leave_out = ()
         if new_action_head(init_meta, model):
             leave_out = ACTION_HEAD  # another embodiment: its head is learned here, the rest comes from stage 2
-            log.info("action head left at init (%s): the --init run acts in %d dims x %d steps (gripper dim %s), "
-                     "this dataset in %d x %d (gripper dim %s)", ", ".join(k.rstrip(".") for k in ACTION_HEAD),
-                     init_meta["action_dim"], init_meta["chunk"], init_meta["policy"].get("gripper_dim", -1),
-                     model.action_dim, model.chunk, model.cfg.gripper_dim)  # fmt: skip
+            log.info(
+                "action head left at init (%s): the --init run acts in %d dims x %d steps (gripper dim %s), "
+                "this dataset in %d x %d (gripper dim %s)",
+                ", ".join(k.rstrip(".") for k in ACTION_HEAD),
+                init_meta["action_dim"],
+                init_meta["chunk"],
+                init_meta["policy"].get("gripper_dim", -1),
+                model.action_dim,
+                model.chunk,
+                model.cfg.gripper_dim,
+            )
         missing = load_weights(model, init, strict=False, leave_out=leave_out)
         log.info("initialised from %s (%d tensors left at init: %s)", init, len(missing), missing[:4])
     mean, std = arm_stats(cache, train_eps, model.gripper_dim)
     model.arm_mean.copy_(torch.from_numpy(mean))
     model.arm_std.copy_(torch.from_numpy(std))
     ft_targets = finetune_targets(model)
-    meta = {"stage": "finetune", "lam": str(Path(lam_run).resolve()) if lam_run else None, "label_set": label_set,
-            "init": str(Path(init).resolve()) if init else None, "dataset": str(Path(dataset).resolve()),
-            "dataset_fingerprint": content_fingerprint(dataset),
-            "camera": training_camera(dataset),
-            "data": dataclasses.asdict(cfg.data), "resolution": cache.resolution,
-            "train_episodes": train_eps, "val_episodes": val_eps, "train_samples": len(train_set),
-            "demos_per_task_cap": cfg.finetune.demos_per_task, "demos_per_task": demos_per_task(cache, train_eps),
-            "tasks": cfg.finetune.tasks, "preset": cfg.preset, "seed": cfg.finetune.seed}  # fmt: skip
+    meta = {
+        "stage": "finetune",
+        "lam": str(Path(lam_run).resolve()) if lam_run else None,
+        "label_set": label_set,
+        "init": str(Path(init).resolve()) if init else None,
+        "dataset": str(Path(dataset).resolve()),
+        "dataset_fingerprint": content_fingerprint(dataset),
+        "camera": training_camera(dataset),
+        "data": dataclasses.asdict(cfg.data),
+        "resolution": cache.resolution,
+        "train_episodes": train_eps,
+        "val_episodes": val_eps,
+        "train_samples": len(train_set),
+        "demos_per_task_cap": cfg.finetune.demos_per_task,
+        "demos_per_task": demos_per_task(cache, train_eps),
+        "tasks": cfg.finetune.tasks,
+        "preset": cfg.preset,
+        "seed": cfg.finetune.seed,
+    }
 
     def step_loss(m, batch, step):
         return finetune_step_loss(m, batch, step, label_set, ft_targets, cfg.policy)
 
-    train(model, train_set, cfg.finetune, out, step_loss,
-          evaluate=lambda m, step: action_metrics(m, val_set, eval_idx, label_set),
-          on_save=lambda m, step: save_policy(m, out, {**meta, "step": step}), progress=progress,
-          stop_after=stop_after, find_unused=True)  # fmt: skip
+    train(
+        model,
+        train_set,
+        cfg.finetune,
+        out,
+        step_loss,
+        evaluate=lambda m, step: action_metrics(m, val_set, eval_idx, label_set),
+        on_save=lambda m, step: save_policy(m, out, {**meta, "step": step}),
+        progress=progress,
+        stop_after=stop_after,
+        find_unused=True,
+    )
     if is_main() and stop_after is None:
         from unilact.eval.policy_report import majority_accuracy, write_policy_report
 
@@ -224,8 +272,9 @@ def finetune(dataset: str | Path, out: str | Path, cfg: Config, init: str | Path
     return out
 
 
-def finetune_step_loss(m, batch: dict, step: int, label_set: str | None, targets: list[str],
-                       policy: PolicyConfig) -> tuple[torch.Tensor, dict]:  # fmt: skip
+def finetune_step_loss(
+    m, batch: dict, step: int, label_set: str | None, targets: list[str], policy: PolicyConfig
+) -> tuple[torch.Tensor, dict]:
     """Stage 3's loss of one step: latent_weight x the latent loss of one fine-tuning target (in
     turn; some samples' action queries blocked from the latents) + the action loss; with no
     `targets` (the no-latent policy), the action loss alone. `m` may be DDP-wrapped or compiled."""
@@ -258,5 +307,13 @@ def mean_action_l1(model: UniLACT, dataset, idx: np.ndarray) -> float:
 
 # Policy settings a fine-tuning run may change on top of its --init run (the rest is the architecture).
 # gripper_dim belongs to the action head, which stage 2 never trains: another one learns a new head.
-FINETUNE_ONLY = {"plan_source", "finetune_targets", "latent_mask_prob", "arm_weight", "gripper_weight", "latent_weight",
-                 "dropout", "gripper_dim"}  # fmt: skip
+FINETUNE_ONLY = {
+    "plan_source",
+    "finetune_targets",
+    "latent_mask_prob",
+    "arm_weight",
+    "gripper_weight",
+    "latent_weight",
+    "dropout",
+    "gripper_dim",
+}

@@ -61,7 +61,8 @@ class UniLACTConfig(PreTrainedConfig):
     depth_key: str | None = None
 
     normalization_mapping: dict[str, NormalizationMode] = field(
-        default_factory=lambda: {t: NormalizationMode.IDENTITY for t in ("VISUAL", "STATE", "ACTION")})  # fmt: skip
+        default_factory=lambda: {t: NormalizationMode.IDENTITY for t in ("VISUAL", "STATE", "ACTION")}
+    )
 
     optimizer_lr: float = 1e-3
     optimizer_weight_decay: float = 1e-4
@@ -96,13 +97,20 @@ class UniLACTConfig(PreTrainedConfig):
             raise ConfigError(f"output_features has no 'action' (it has {sorted(self.output_features or {})})")
 
     def get_optimizer_preset(self) -> AdamWConfig:
-        return AdamWConfig(lr=self.optimizer_lr, betas=(0.9, 0.95), weight_decay=self.optimizer_weight_decay,
-                           grad_clip_norm=self.optimizer_grad_clip_norm)  # fmt: skip
+        return AdamWConfig(
+            lr=self.optimizer_lr,
+            betas=(0.9, 0.95),
+            weight_decay=self.optimizer_weight_decay,
+            grad_clip_norm=self.optimizer_grad_clip_norm,
+        )
 
     def get_scheduler_preset(self) -> CosineDecayWithWarmupSchedulerConfig:
         return CosineDecayWithWarmupSchedulerConfig(
-            num_warmup_steps=self.scheduler_warmup_steps, num_decay_steps=self.scheduler_decay_steps,
-            peak_lr=self.optimizer_lr, decay_lr=self.optimizer_lr * self.scheduler_min_lr_ratio)  # fmt: skip
+            num_warmup_steps=self.scheduler_warmup_steps,
+            num_decay_steps=self.scheduler_decay_steps,
+            peak_lr=self.optimizer_lr,
+            decay_lr=self.optimizer_lr * self.scheduler_min_lr_ratio,
+        )
 
     def run_dir(self) -> str:
         """`run`; a saved policy's relative `unilact/` resolved against its folder (`pretrained_path`,
@@ -128,9 +136,11 @@ class UniLACTConfig(PreTrainedConfig):
             return None
         lam = self.lam or meta.get("lam")
         if lam is None or not (Path(lam) / "config.json").is_file():
-            raise ConfigError(f"the latent loss labels with the LAM the run {self.run} was labelled with, {lam}, "
-                              "which is not a LAM run here: point --policy.lam at it, or train the action loss "
-                              "only with --policy.latent_loss=false")  # fmt: skip
+            raise ConfigError(
+                f"the latent loss labels with the LAM the run {self.run} was labelled with, {lam}, "
+                "which is not a LAM run here: point --policy.lam at it, or train the action loss "
+                "only with --policy.latent_loss=false"
+            )
         self.latent_loss, self.lam = True, str(Path(lam).resolve())
         if self.lam_offset is None:
             self.lam_offset = int(read_json(Path(lam) / "config.json")["frame_offset"])

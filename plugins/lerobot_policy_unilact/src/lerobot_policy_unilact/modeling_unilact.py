@@ -44,16 +44,22 @@ class UniLACTPolicy(PreTrainedPolicy):
         super().__init__(config)
         config.validate_features()
         if config.run is None:
-            raise ConfigError("--policy.run is unset: name the UniLACT run to start from (a `unilact finetune` "
-                              "output, or a `unilact pretrain` output)")  # fmt: skip
+            raise ConfigError(
+                "--policy.run is unset: name the UniLACT run to start from (a `unilact finetune` "
+                "output, or a `unilact pretrain` output)"
+            )
         meta = run_meta(config.run)
         action_dim = int(config.output_features["action"].shape[0])
         if config.chunk_size != meta["chunk"] and meta["stage"] != "pretrain":
-            raise ConfigError(f"chunk_size={config.chunk_size}, but the run {config.run} predicts {meta['chunk']} actions")
+            raise ConfigError(
+                f"chunk_size={config.chunk_size}, but the run {config.run} predicts {meta['chunk']} actions"
+            )
         self.model = build_model(meta, action_dim, config.chunk_size)
         new_head = meta["stage"] == "pretrain"  # stage 2 never trains the action head
         same_shape = (meta["action_dim"], meta["chunk"]) == (action_dim, config.chunk_size)
-        load_weights(self.model, config.run, strict=same_shape and not new_head, leave_out=() if same_shape else ACTION_HEAD)
+        load_weights(
+            self.model, config.run, strict=same_shape and not new_head, leave_out=() if same_shape else ACTION_HEAD
+        )
         if new_head:
             set_arm_stats(self.model, dataset_stats, config.run)
         self.labeller = None  # the labelling LAM: loaded here for lerobot-train, else at the first forward
@@ -112,12 +118,16 @@ class UniLACTPolicy(PreTrainedPolicy):
         features = getattr(dataset_meta, "features", None)
         if features is not None:
             if labeller.needs_depth and cfg.depth_key not in features:
-                raise ConfigError(f"the LAM {cfg.lam} reads depth and the dataset has no {cfg.depth_key!r} (its "
-                                  f"features: {sorted(features)}); name it with --policy.depth_key")  # fmt: skip
+                raise ConfigError(
+                    f"the LAM {cfg.lam} reads depth and the dataset has no {cfg.depth_key!r} (its "
+                    f"features: {sorted(features)}); name it with --policy.depth_key"
+                )
             h = labeller.offset(dataset_meta.fps)
             if h != cfg.lam_offset:
-                raise ConfigError(f"the LAM {cfg.lam} labels pairs {h} frames apart at this dataset's "
-                                  f"{dataset_meta.fps} fps, but lam_offset={cfg.lam_offset}: set --policy.lam_offset={h}")  # fmt: skip
+                raise ConfigError(
+                    f"the LAM {cfg.lam} labels pairs {h} frames apart at this dataset's "
+                    f"{dataset_meta.fps} fps, but lam_offset={cfg.lam_offset}: set --policy.lam_offset={h}"
+                )
             info = (features.get(cfg.depth_key) or {}).get("info") or {}
             self.depth_metric = bool(info.get("is_metric", True))
         self.labeller = labeller
@@ -144,8 +154,18 @@ class UniLACTPolicy(PreTrainedPolicy):
         rng = np.random.default_rng(self.steps) if self.training else None
         shift = self.config.augment_shift if self.training else 0
         names, queries, labels, labelled = self.latent_targets(batch)
-        b = stage3_batch(batch, self.config.image_key, self.resolution, names, queries, shift, rng, self.config.task_map,
-                         labels, labelled)  # fmt: skip
+        b = stage3_batch(
+            batch,
+            self.config.image_key,
+            self.resolution,
+            names,
+            queries,
+            shift,
+            rng,
+            self.config.task_map,
+            labels,
+            labelled,
+        )
         b["rgb"] = b["rgb"].to(self.device)
         loss, logs = finetune_step_loss(self.model, b, self.steps, self.label_set, self.targets, self.model.cfg)
         if self.training:
@@ -154,8 +174,10 @@ class UniLACTPolicy(PreTrainedPolicy):
 
     def get_optim_params(self) -> list[dict]:
         decay, no_decay = decay_groups(self.model)
-        return [{"params": decay, "weight_decay": self.config.optimizer_weight_decay},
-                {"params": no_decay, "weight_decay": 0.0}]  # fmt: skip
+        return [
+            {"params": decay, "weight_decay": self.config.optimizer_weight_decay},
+            {"params": no_decay, "weight_decay": 0.0},
+        ]
 
     @property
     def device(self) -> torch.device:
@@ -170,7 +192,10 @@ class UniLACTPolicy(PreTrainedPolicy):
             self.config._save_pretrained(save_directory)
         finally:
             self.config.run = run
-        meta = {**self.meta, "stage": "finetune" if self.steps or self.meta.get("stage") == "finetune" else self.meta["stage"]}
+        meta = {
+            **self.meta,
+            "stage": "finetune" if self.steps or self.meta.get("stage") == "finetune" else self.meta["stage"],
+        }
         meta["lerobot"] = {"steps": self.steps + int(self.meta.get("lerobot", {}).get("steps", 0))}
         save_policy(self.model, save_directory / RUN_DIR, meta)
         link_or_copy(save_directory / RUN_DIR / WEIGHTS, save_directory / WEIGHTS)
@@ -179,8 +204,10 @@ class UniLACTPolicy(PreTrainedPolicy):
     def from_pretrained(cls, pretrained_name_or_path, *, config: UniLACTConfig | None = None, **kwargs):
         folder = Path(pretrained_name_or_path)
         if not (folder / RUN_DIR / "config.json").is_file():
-            raise ConfigError(f"{folder}: not a saved UniLACT policy ({RUN_DIR}/config.json missing); write one with "
-                              "`unilact export-lerobot RUN OUT` or lerobot-train --policy.type=unilact")  # fmt: skip
+            raise ConfigError(
+                f"{folder}: not a saved UniLACT policy ({RUN_DIR}/config.json missing); write one with "
+                "`unilact export-lerobot RUN OUT` or lerobot-train --policy.type=unilact"
+            )
         if config is None:
             config = UniLACTConfig.from_pretrained(folder)
         config.run = str(folder / RUN_DIR)
@@ -206,16 +233,20 @@ def check_lam_fits(labeller, latent: LatentSpec, lam) -> None:
     sizes = {c: cfg.unified_codebook_size if c == "unified" else cfg.codebook_size for c in labeller.code_names}
     wanted = dict(latent.sizes)
     if cfg.queries != latent.queries or any(sizes.get(c) != n for c, n in wanted.items()):
-        raise ConfigError(f"the LAM {lam} gives {cfg.queries} codes per frame of {sizes}, but the policy predicts "
-                          f"{latent.queries} of {wanted}: --policy.lam must be the LAM its latents came from")  # fmt: skip
+        raise ConfigError(
+            f"the LAM {lam} gives {cfg.queries} codes per frame of {sizes}, but the policy predicts "
+            f"{latent.queries} of {wanted}: --policy.lam must be the LAM its latents came from"
+        )
 
 
 def set_arm_stats(model: UniLACT, dataset_stats: dict | None, run) -> None:
     """A new action head's arm normalisation from LeRobot's dataset statistics (`train.stage3.arm_stats`
     fits them on the fine-tuning demos; here: every frame of the dataset LeRobot trains on)."""
     if not dataset_stats or "action" not in dataset_stats:
-        raise ConfigError(f"{run} is a pretrain run: its new action head needs the dataset's action statistics "
-                          "(meta/stats.json 'action'), which LeRobot did not pass")  # fmt: skip
+        raise ConfigError(
+            f"{run} is a pretrain run: its new action head needs the dataset's action statistics "
+            "(meta/stats.json 'action'), which LeRobot did not pass"
+        )
     mean = torch.as_tensor(np.asarray(dataset_stats["action"]["mean"]), dtype=torch.float32).flatten()
     std = torch.as_tensor(np.asarray(dataset_stats["action"]["std"]), dtype=torch.float32).flatten()
     g = model.gripper_dim
@@ -232,4 +263,3 @@ def link_or_copy(src: Path, dst: Path) -> None:
         os.link(src, dst)  # one file on disk for both layouts
     except OSError:
         shutil.copyfile(src, dst)
-

@@ -27,19 +27,28 @@ from lerobot.utils.constants import POLICY_POSTPROCESSOR_DEFAULT_NAME, POLICY_PR
 from lerobot_policy_unilact.configuration_unilact import UniLACTConfig
 
 
-def make_unilact_pre_post_processors(config: UniLACTConfig, dataset_stats: dict | None = None) -> tuple[
+def make_unilact_pre_post_processors(
+    config: UniLACTConfig, dataset_stats: dict | None = None
+) -> tuple[
     PolicyProcessorPipeline[dict[str, Any], dict[str, Any]], PolicyProcessorPipeline[PolicyAction, PolicyAction]
-]:  # fmt: skip
+]:
     """-> (pre-processor, post-processor); they change no value (see the module docstring)."""
     features = {**config.input_features, **config.output_features}
     identity = dict(norm_map=config.normalization_mapping, stats=dataset_stats)
     pre = PolicyProcessorPipeline[dict[str, Any], dict[str, Any]](
-        steps=[RenameObservationsProcessorStep(rename_map={}), AddBatchDimensionProcessorStep(),
-               DeviceProcessorStep(device=config.device), NormalizerProcessorStep(features=features, **identity)],  # fmt: skip
+        steps=[
+            RenameObservationsProcessorStep(rename_map={}),
+            AddBatchDimensionProcessorStep(),
+            DeviceProcessorStep(device=config.device),
+            NormalizerProcessorStep(features=features, **identity),
+        ],
         name=POLICY_PREPROCESSOR_DEFAULT_NAME,
     )
     post = PolicyProcessorPipeline[PolicyAction, PolicyAction](
-        steps=[UnnormalizerProcessorStep(features=config.output_features, **identity), DeviceProcessorStep(device="cpu")],
+        steps=[
+            UnnormalizerProcessorStep(features=config.output_features, **identity),
+            DeviceProcessorStep(device="cpu"),
+        ],
         name=POLICY_POSTPROCESSOR_DEFAULT_NAME,
         to_transition=policy_action_to_transition,
         to_output=transition_to_policy_action,
