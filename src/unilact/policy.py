@@ -19,19 +19,8 @@ import numpy as np
 import torch
 
 from unilact.data.cache import resize_rgb
+from unilact.data.camera import training_camera
 from unilact.errors import UnilactError
-
-
-def training_camera(dataset: str | Path) -> dict | None:
-    """{"name", "resolution"} of the camera a `unilact collect` dataset was rendered from (its
-    meta/unilact.json), None for a dataset that does not record one."""
-    import json
-
-    meta = Path(dataset) / "meta" / "unilact.json"
-    collect = json.loads(meta.read_text()).get("collect", {}) if meta.is_file() else {}
-    if collect.get("camera") is None or collect.get("resolution") is None:
-        return None
-    return {"name": collect["camera"], "resolution": int(collect["resolution"])}
 
 
 def policy_camera(meta: dict) -> dict | None:

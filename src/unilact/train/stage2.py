@@ -16,10 +16,10 @@ from safetensors.torch import load_file, save_file
 from unilact.atomic import atomic_path, write_json_atomic
 from unilact.config import Config, DataConfig, PolicyConfig, require_same
 from unilact.data.cache import FrameCache, build_cache, content_fingerprint, default_cache_dir
+from unilact.data.camera import training_camera
 from unilact.data.windows import PolicyWindows, cap_demos, keep_tasks, split_episodes
 from unilact.errors import ConfigError, UnilactError
 from unilact.models.policy import LATENT_INPUTS, MULTI, TARGET_CODE, LatentSpec, UniLACT
-from unilact.policy import training_camera
 from unilact.train.loop import collate, is_main, prepare_run_dir, setup_distributed, to_device, train
 
 log = logging.getLogger(__name__)

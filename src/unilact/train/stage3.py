@@ -24,10 +24,10 @@ import torch.nn.functional as F
 
 from unilact.config import Config, PolicyConfig, require_same
 from unilact.data.cache import build_cache, content_fingerprint
+from unilact.data.camera import training_camera
 from unilact.data.windows import demos_per_task
 from unilact.errors import ConfigError, UnilactError
 from unilact.models.policy import ACTION_HEAD, TARGET_CODE, LatentSpec, UniLACT
-from unilact.policy import training_camera
 from unilact.train.loop import collate, is_main, prepare_run_dir, to_device, train
 from unilact.train.stage2 import (
     core,
