@@ -86,14 +86,15 @@ def test_seed_means_differences_and_files(tmp_path, capsys):
     assert png.stat().st_size > 1000 and not list(tmp_path.glob("*.tmp*"))
 
 
-def test_a_two_against_one_pair_takes_the_df_of_the_whole_family():
+def test_a_pair_with_a_lone_seed_takes_the_df_of_the_whole_family_and_the_others_their_own():
     big = [policy({"reach-v3": k, "push-v3": k}) for k in (14, 10)]
     small = [policy({"reach-v3": 4, "push-v3": 4})]
     mid = [policy({"reach-v3": k, "push-v3": k}) for k in (6, 8, 10)]
     s = compare_results({"big": big, "small": small, "mid": mid}, n_boot=500)
     seen = {(p["a"], p["b"]): p for p in s["pairs"] if p["split"] == "seen"}
     assert s["seed_spread"]["dof"] == 3  # big 1 + mid 2; the lone seed adds none
-    assert {p["df"] for p in seen.values()} == {3} and seen["big", "small"]["method"] == "t"
+    assert seen["big", "small"]["df"] == seen["small", "mid"]["df"] == 3 and seen["big", "small"]["method"] == "t"
+    assert 1 < seen["big", "mid"]["df"] < 3  # seeds on both sides: Welch on the pair's own, not the family's
     pair = compare_results({"big": big, "small": small}, n_boot=500)["pairs"][0]  # the pair alone: df 1
     width = [p["ci95"][1] - p["ci95"][0] for p in (pair, seen["big", "small"])]
     assert pair["df"] == 1 and width[0] > width[1]
