@@ -459,9 +459,9 @@ def provenance_lines(result: dict) -> list[str]:
     p, code, out = result.get("policy"), result.get("code") or {}, []
     if p:
         out.append(
-            f"Policy `{p['path']}` (model.safetensors sha256 {p['sha256'][:12]}…; variant {p['variant']}, "
+            f"Policy `{Path(p['path']).name}` (model.safetensors sha256 {p['sha256'][:12]}…; variant {p['variant']}, "
             f"preset {p.get('preset') or 'not recorded'}, training seed {p.get('seed')}, "
-            f"initialised from {p.get('init') or 'scratch'})."
+            f"initialised from {Path(p['init']).name if p.get('init') else 'scratch'})."
         )
         if "head" in p:
             out.append(policy_head_line(p["head"]))
