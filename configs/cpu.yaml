@@ -6,6 +6,7 @@ collect:
   camera: near            # the `workspace` view 0.2 m closer (docs/camera.md)
   resolution: 128
   workers: 2
+  video_behaviour: play   # video episodes: the expert with play-like detours and noise (experiments/latent-motion)
 data:
   resolution: 64          # the LAM and policy run at 64 px on this CPU (collected frames are 128 px)
   frame_offset_s: 0.167   # H = 13 steps at 80 Hz (the paper's H = 5 at 30 Hz); chosen by measurement, experiments/latent-horizon
@@ -13,6 +14,8 @@ data:
 lam:
   mode: unilarn
   image_size: 64
+  quantiser: fsq          # 8 x 4 x 4 = 128 codes a token: the VQ codebooks' decoders ignored their codes
+  changed_weight: 20.0    # the pixels that move weigh 21x in the decoders' MSE (experiments/latent-motion)
 lam_train:
   steps: 1000             # sized so that `unilact pipeline` fits in an hour on 2 cores (docs/results/)
   batch_size: 32

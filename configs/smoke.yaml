@@ -17,6 +17,7 @@ lam:
   fdm_width: 64
   codebook_size: 16
   unified_codebook_size: 16
+  fsq_levels: [4, 4]      # 16 codes, the codebooks' size
   queries: 4
 lam_train:
   steps: 20

@@ -137,6 +137,7 @@ def test_interrupted_collection_is_resumable(tmp_path, sig, dataset):
         "collect.max_steps=150",
         "collect.seen_tasks=[reach-v3]",
         "collect.action_noise_std=0.05",
+        "collect.video_behaviour=expert",  # the reference fixture's (CollectConfig's default); the cpu preset plays
     ]
     proc = _cli(*args)
     deadline = time.time() + 120
