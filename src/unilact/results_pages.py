@@ -517,6 +517,54 @@ def demo_cpus(pg: Page) -> str:
     return f"within {100 * max(_cpu_gaps(pg)):.1f} points"
 
 
+# `make demo` after the stage-1 change (FSQ, play-like video, the changed-pixel weight)
+
+DEMO_FSQ = "docs/results/pipeline-cpu-fsq"
+DEMO_FSQ_RUNS = {"UniLACT": "unilact", "RGB-only latents": "rgb", "no latents": "none"}
+
+
+def _control(q: dict) -> str:
+    """Changed-pixel MSE with another pair's latents over the MSE with its own, per modality."""
+    return ", ".join(f"{m} {q['mse_changed_other_latent'][m] / q['mse_changed'][m]:.2f}" for m in q["mse_changed"])
+
+
+@block(RESULTS, "demo-fsq")
+def demo_fsq(pg: Page) -> str:
+    lines = [
+        "| policy | seen | unseen | LAM: changed pixels, another pair's latents / own | LAM probe R² all / seen / "
+        "video-only | stage 2 generated tokens, held-out seen / unseen video (chance) |",
+        "|---|---|---|---|---|---|",
+    ]
+    for name, v in DEMO_FSQ_RUNS.items():
+        e = pg.json(f"{DEMO_FSQ}/eval-{v}/eval.json")
+        cells = [f"[{pct(e['seen'])}%]({pg.link(f'{DEMO_FSQ}/eval-{v}/eval.json')})", f"{pct(e['unseen'])}%"]
+        if v == "none":
+            cells += ["–", "–", "–"]
+        else:
+            lam = f"{DEMO_FSQ}/lam-{v}/lam_quality.json"
+            q = pg.json(lam)
+            probe = q["probe"].get("unified") or q["probe"]["rgb"]
+            t = pg.json(f"{DEMO_FSQ}/transfer/{v}.json")
+            cells += [
+                f"[{_control(q)}]({pg.link(lam)})",
+                " / ".join(f"{probe[k]:.2f}" for k in ("r2", "r2_seen", "r2_video_only")),
+                f"[{t['seen']['generated']:.2f} / {t['unseen']['generated']:.2f}]"
+                f"({pg.link(f'{DEMO_FSQ}/transfer/{v}.json')}) ({t['seen']['majority']:.2f} / "
+                f"{t['unseen']['majority']:.2f})",
+            ]
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+@block(RESULTS, "demo-fsq-cost")
+def demo_fsq_cost(pg: Page) -> str:
+    e = pg.json(f"{DEMO_FSQ}/eval-unilact/eval.json")
+    return (
+        f"{e['settings']['episodes']} episodes per task, [{wall_minutes(pg, f'{DEMO_FSQ}/report.md'):.1f} min]"
+        f"({pg.link(f'{DEMO_FSQ}/report.md')}) on a 2-core AMD EPYC"
+    )
+
+
 # the two hand-run cpu_long chains
 
 CHAINS = "experiments/second-latent-chain"
@@ -793,8 +841,9 @@ def headline_latent_weight(pg: Page) -> str:
 @block(README, "demo-time")
 def demo_time(pg: Page) -> str:
     return (
-        f"[{wall_minutes(pg, f'{DEMO}/report.md'):.1f} min]({pg.link(f'{DEMO}/report.md')}) on an AVX-512 EPYC, "
-        f"[{wall_minutes(pg, f'{ZEN3}/report.md'):.1f} min]({pg.link(f'{ZEN3}/report.md')}) on a Zen 3"
+        f"[{wall_minutes(pg, f'{DEMO_FSQ}/report.md'):.1f} min]({pg.link(f'{DEMO_FSQ}/report.md')}) on an AMD EPYC; "
+        f"before its stage 1 changed, [{wall_minutes(pg, f'{DEMO}/report.md'):.1f} min]({pg.link(f'{DEMO}/report.md')}) "
+        f"on an AVX-512 EPYC, [{wall_minutes(pg, f'{ZEN3}/report.md'):.1f} min]({pg.link(f'{ZEN3}/report.md')}) on a Zen 3"
     )
 
 
