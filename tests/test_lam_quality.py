@@ -136,3 +136,13 @@ def test_an_fsq_lam_trains_labels_and_resumes_its_codes(dataset, tmp_path):  # n
     labels = np.load(cache.path / "labels" / "fsq" / "z_unified.npy")
     used = labels[labels >= 0]
     assert used.size and used.max() < 16 and used.min() >= 0
+
+
+def test_the_latent_motion_tables_match_their_committed_runs():
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    script = Path(__file__).resolve().parents[1] / "experiments" / "latent-motion" / "table.py"
+    done = subprocess.run([sys.executable, str(script), "--check"], capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
