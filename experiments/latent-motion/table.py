@@ -24,6 +24,7 @@ RUNS = {  # folder (relative to this one): the LAM, its video and what differs f
     "rgb-expert-fsq": "RGB-only, FSQ, expert video",
     "rgb-play-fsq": "RGB-only, FSQ, play video",
     "rgb-play-fsq-changed": "RGB-only, FSQ, play video, changed_weight 20 (the cpu preset now)",
+    "rgb-play-fsq-changed-3000": "the same, 3,000 steps",
     "../../docs/results/pipeline-cpu-fsq/lam-rgb": "RGB-only, `make demo` (the cpu preset now)",
     "../../docs/results/pipeline-cpu-fsq/lam-unilact": "UniLARN, `make demo` (the cpu preset now)",
 }
