@@ -22,6 +22,7 @@ import numpy as np
 
 from unilact.config import DataConfig
 from unilact.data.cache import build_cache
+from unilact.data.windows import seen_tasks
 from unilact.eval import lam_quality as lq
 from unilact.train.stage1 import load_lam, pair_sets
 
@@ -39,7 +40,7 @@ def probe_run(run: Path) -> dict:
     cache = build_cache(meta["dataset"], None, data, progress=False)
     h = meta["frame_offset"]
     train, val = pair_sets(cache, h, meta["train_episodes"], meta["val_episodes"], data, None, 0, augment=False)
-    seen = lq.seen_tasks(cache)
+    seen = seen_tasks(cache.episodes)
     tr_has, tr_seen = lq._window_flags(train, seen)
     va_has, va_seen = lq._window_flags(val, seen)
     rng = np.random.default_rng(0)

@@ -31,6 +31,11 @@ def select_episodes(cache: FrameCache, roles=ROLES_ALL, episodes=None) -> list[i
     return [i for i, e in enumerate(cache.episodes) if e["role"] in roles and i in keep]
 
 
+def seen_tasks(episodes: list[dict]) -> set[str]:
+    """Tasks with at least one action-labelled `demo` episode (the others are video only)."""
+    return {e["task_name"] for e in episodes if e["role"] == "demo"}
+
+
 def held_out_count(n: int, holdout: float) -> int:
     """Episodes of one (task, role) group of `n` that `split_episodes` holds out."""
     return min(n - 1, max(1, round(holdout * n))) if holdout > 0 and n > 1 else 0

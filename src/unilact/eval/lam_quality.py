@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from unilact.data.windows import seen_tasks
 from unilact.models.unilarn import CHANGED, changed_mask, pair_inputs, resize
 from unilact.train.loop import collate, to_device
 
@@ -209,11 +210,6 @@ def ridge_r2(x_train, y_train, x_test, y_test, lam: float = 1.0, per_dim: bool =
     return [float(v) for v in r2] if per_dim else float(np.mean(r2))
 
 
-def seen_tasks(cache) -> set[str]:
-    """Tasks with at least one action-labelled `demo` episode (the others are video only)."""
-    return {e["task_name"] for e in cache.episodes if e["role"] == "demo"}
-
-
 def _spaced(pool: np.ndarray, k: int) -> np.ndarray:
     """At most k entries of `pool` evenly spaced (so every held-out episode is represented)."""
     return pool if len(pool) <= k else pool[np.linspace(0, len(pool) - 1, k).astype(int)]
@@ -235,7 +231,7 @@ def probe(model, train_windows, val_windows, max_train: int = 4000, seed: int = 
     and scored on the held-out windows of each group (absent where a group has fewer than two).
     {} when either side has fewer than two windows with actions (a video-only set has nothing to probe)."""
     rng = np.random.default_rng(seed)
-    seen = seen_tasks(train_windows.cache)
+    seen = seen_tasks(train_windows.cache.episodes)
     tr_has, tr_seen = _window_flags(train_windows, seen)
     va_has, va_seen = _window_flags(val_windows, seen)
     if min(tr_has.sum(), va_has.sum()) < 2:

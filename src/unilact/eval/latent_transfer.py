@@ -19,17 +19,17 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from unilact.data.windows import PolicyWindows
+from unilact.data.windows import PolicyWindows, seen_tasks
 from unilact.errors import UnilactError
 from unilact.models.policy import TARGET_CODE
 
 
 def task_split(episodes: list[dict], ids: list[int]) -> dict[str, list[int]]:
     """{"seen": ids of tasks with a `demo` episode anywhere in the dataset, "unseen": the others}."""
-    seen_tasks = {e["task_name"] for e in episodes if e["role"] == "demo"}
+    seen = seen_tasks(episodes)
     return {
-        "seen": [i for i in ids if episodes[i]["task_name"] in seen_tasks],
-        "unseen": [i for i in ids if episodes[i]["task_name"] not in seen_tasks],
+        "seen": [i for i in ids if episodes[i]["task_name"] in seen],
+        "unseen": [i for i in ids if episodes[i]["task_name"] not in seen],
     }
 
 
