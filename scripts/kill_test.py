@@ -183,7 +183,7 @@ def stage_at_kill(out: str, run: Path) -> str:
 
 
 class Pipeline:
-    """`unilact pipeline --preset PRESET --out RUN --quiet`, one attempt at a time, in its own session."""
+    """`unilact pipeline --preset PRESET --out RUN --quiet`, one attempt at a time, in its own process session (setsid)."""
 
     def __init__(self, run: Path, preset: str, env: dict, logs: Path):
         self.run, self.preset, self.env, self.logs = run, preset, env, logs
